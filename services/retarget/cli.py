@@ -16,6 +16,7 @@ from typing import Any
 
 from protos.errors import InvalidInput
 from services.common.cli_groups import add_serve_arguments, run_app, subgroup
+from services.retarget.bench import register_bench
 
 __all__ = ["RUN_MIN_SECONDS", "register"]
 
@@ -71,6 +72,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     prev.add_argument("--size", type=int, default=320, help="panel size, px (default 320)")
     prev.add_argument("--max-frames", type=int, default=400, help="longest GIF, frames (default 400)")
     prev.set_defaults(func=_preview)
+
+    register_bench(sub)
 
     serve = subgroup(sub, "serve", "run a service's HTTP API")
     sp = serve.add_parser("retarget", help="the retarget API (dataset builds)")

@@ -18,6 +18,7 @@ __all__ = [
     "first_difference",
     "floor_penetration",
     "foot_slip",
+    "ground_slip",
     "joint_velocity_limit",
     "obstacle_clearance",
     "pair_distance",
@@ -25,6 +26,7 @@ __all__ = [
     "posture",
     "relative_direction",
     "relative_position",
+    "robust_factor",
     "rotation_target",
     "scale_prior",
     "smoothness",
@@ -36,8 +38,29 @@ def _frame_mask(mask: jax.Array, ndim: int) -> jax.Array:
     return mask.reshape(mask.shape + (1,) * (ndim - 2))
 
 
+def robust_factor(err: jax.Array, delta: float) -> jax.Array:
+    """Per-keypoint factor that turns a squared distance into a pseudo-Huber loss.
+
+    ``(c·e)² = 2δ(√(e² + δ²) − δ)``: ≈ e² below ``delta``, ≈ 2δ·e (an L1 distance) above it, so a
+    few structurally unreachable keypoints do not pull the others off their targets.
+
+    Args:
+        err: (...,) distances, m.
+        delta: Transition distance, m (> 0).
+
+    Returns:
+        (...,) factors ``c`` in (0, 1].
+    """
+    return jnp.sqrt(2.0 * delta / (jnp.sqrt(err * err + delta * delta) + delta))
+
+
 def absolute_position(
-    robot: jax.Array, target: jax.Array, keypoint_weight: jax.Array, mask: jax.Array, weight: float
+    robot: jax.Array,
+    target: jax.Array,
+    keypoint_weight: jax.Array,
+    mask: jax.Array,
+    weight: float,
+    delta: float = 0.0,
 ) -> jax.Array:
     """Robot keypoints onto (scaled) target positions.
 
@@ -47,11 +70,14 @@ def absolute_position(
         keypoint_weight: (B, K) per-keypoint weights (0 disables a keypoint).
         mask: (B, L) real frames.
         weight: Cost weight.
+        delta: 0 for squared distances; > 0 for the pseudo-Huber loss of ``robust_factor``, m.
 
     Returns:
         (B, L, K, 3) residual.
     """
     r = (robot - target) * keypoint_weight[:, None, :, None]
+    if delta > 0:
+        r = r * robust_factor(jnp.sqrt(jnp.sum((robot - target) ** 2, axis=-1) + 1e-12), delta)[..., None]
     return weight * r * _frame_mask(mask, 4)
 
 
@@ -109,6 +135,42 @@ def foot_slip(feet: jax.Array, contact: jax.Array, mask: jax.Array, weight: floa
     step = feet[:, 1:, :, :, :2] - feet[:, :-1, :, :, :2]
     on = contact[:, 1:] * contact[:, :-1] * mask[:, 1:, None] * mask[:, :-1, None]
     return weight * step * on[..., None, None]
+
+
+def ground_slip(
+    feet: jax.Array,
+    mask: jax.Array,
+    fps: float | jax.Array,
+    weight: float,
+    height: float = 0.06,
+    speed: float = 0.4,
+    softness: float = 0.01,
+) -> jax.Array:
+    """Sole points near the floor that slide, whatever the source contacts say.
+
+    A point within ``height`` of the floor moving horizontally faster than ``speed`` scuffs the
+    floor: the residual is the excess step, gated by a sigmoid of the height, so the optimiser
+    either slows the point or lifts it. Thresholds sit inside the skating metric's (5 cm, 0.5 m/s,
+    ``protos.metrics``) so that the metric's transitions are covered with a margin.
+
+    Args:
+        feet: (B, L, F, P, 3) sole points.
+        mask: (B, L) real frames.
+        fps: Frame rate, Hz.
+        weight: Cost weight.
+        height: Height below which a point counts as grounded, m.
+        speed: Horizontal speed allowed near the floor, m/s.
+        softness: Width of the height gate, m.
+
+    Returns:
+        (B, L - 1, F, P) residual, m per frame.
+    """
+    step = feet[:, 1:, ..., :2] - feet[:, :-1, ..., :2]
+    dist = jnp.sqrt(jnp.sum(step * step, axis=-1) + 1e-12)
+    low = jnp.maximum(feet[:, 1:, ..., 2], feet[:, :-1, ..., 2])
+    gate = jax.nn.sigmoid((height - low) / softness)
+    m = (mask[:, 1:] * mask[:, :-1])[..., None, None]
+    return weight * gate * jax.nn.relu(dist - speed / fps) * m
 
 
 def contact_foot_height(feet: jax.Array, contact: jax.Array, mask: jax.Array, weight: float) -> jax.Array:

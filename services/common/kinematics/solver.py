@@ -8,7 +8,11 @@ Variables per clip: ``q`` (L, 29) joint angles, ``root_pos`` (L, 3), ``root_rotv
 rotation vector applied on top of the warm-start root orientation ``root_rot0`` — and
 ``log_scale`` (1,). Joint position limits are hard: every step is projected onto the limit box,
 so outputs have zero violations. The 27-DoF mode holds waist roll and pitch at zero.
-The loop is projected Adam with a cosine-decayed step, written out in ``_solve``.
+The loop is projected Adam with a cosine-decayed step, written out in ``_solve``. Optionally
+(``SolverOptions.warmup_steps``) it starts from a per-frame Gauss-Newton solve of the per-frame
+costs (absolute keypoints, posture, floor, contact height) with hard limits by an active set, so
+that Adam only has to add what couples frames (foot slip, smoothness, speed limits).
+Keypoints and sole points come from ``point_fk`` (analytic gradient and Jacobian).
 """
 
 from __future__ import annotations
@@ -19,10 +23,12 @@ from dataclasses import dataclass, field, replace
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg
 import numpy as np
 
 from protos import embodiment
 from services.common.kinematics import costs
+from services.common.kinematics.point_fk import point_jacobian, point_positions
 from services.common.kinematics.robot import KinematicTree, g1_tree
 
 __all__ = [
@@ -66,6 +72,7 @@ def so3_exp(w: jax.Array) -> jax.Array:
             "relative",
             "direction",
             "foot_slip",
+            "ground_slip",
             "contact_height",
             "floor",
             "smooth_q",
@@ -89,6 +96,9 @@ class TrackingWeights:
     """Unit directions between neighbours (relative joint angles)."""
     foot_slip: float = 3.0
     """Horizontal foot motion while the source foot is in contact."""
+    ground_slip: float = 0.0
+    """Sole points near the floor sliding faster than ``SolverOptions.ground_slip_speed_mps``,
+    whatever the source contacts (``costs.ground_slip``); 0 leaves it out."""
     contact_height: float = 1.0
     """Feet in contact rest on the floor."""
     floor: float = 10.0
@@ -125,6 +135,17 @@ class SolverOptions:
     """27-DoF mode: waist roll and pitch held at zero (paper §III-C)."""
     optimise_scale: bool = True
     """Optimise the link-length scale (retargeting); False keeps ``log_scale0`` (F_post)."""
+    warmup_steps: int = 0
+    """Per-frame Gauss-Newton steps before Adam (0: start Adam from ``init`` as given)."""
+    warmup_damping: float = 1e-3
+    """Levenberg-Marquardt damping of the warm-up steps (added to every diagonal entry)."""
+    robust_delta_m: float = 0.0
+    """> 0: absolute keypoint distances use a pseudo-Huber loss with this transition, m
+    (``costs.robust_factor``); 0: squared distances."""
+    ground_slip_height_m: float = 0.06
+    """Height below which a sole point counts as grounded for ``TrackingWeights.ground_slip``, m."""
+    ground_slip_speed_mps: float = 0.4
+    """Horizontal sole-point speed allowed near the floor, m/s."""
 
 
 @functools.partial(
@@ -193,25 +214,49 @@ def _sole_offsets() -> np.ndarray:
     return np.array([embodiment.FOOT_SOLE_POINTS["heel"], embodiment.FOOT_SOLE_POINTS["toe"]])
 
 
+def _points(frames: tuple[str, ...]) -> tuple[tuple[str, tuple[float, float, float]], ...]:
+    """The tracked frames, then heel and toe of the left and right sole (``FOOT_SOLE_POINTS``)."""
+    sole = [
+        (f"{side}_ankle_roll_link", (float(off[0]), float(off[1]), float(off[2])))
+        for side in ("left", "right")
+        for off in _sole_offsets()
+    ]
+    return (*((f, (0.0, 0.0, 0.0)) for f in frames), *sole)
+
+
 def _loss_terms(
-    v: TrackingVars, p: TrackingProblem, w: TrackingWeights, tree: KinematicTree, vel_limit: jax.Array
+    v: TrackingVars,
+    p: TrackingProblem,
+    w: TrackingWeights,
+    tree: KinematicTree,
+    vel_limit: jax.Array,
+    options: SolverOptions | None = None,
 ) -> dict[str, jax.Array]:
+    options = options or SolverOptions()
     root_rot = p.root_rot0 @ so3_exp(v.root_rotvec)
-    fk = jax.vmap(jax.vmap(tree.forward_kinematics_mat))
-    pos, rot = fk(v.root_pos, root_rot, v.q)
-    idx = tree.frame_indices(list(p.frames))
-    robot = pos[:, :, idx]
-    target = p.target * jnp.exp(v.log_scale)[p.scale_index][:, None, None, None]
-    feet_idx = tree.frame_indices(["left_ankle_roll_link", "right_ankle_roll_link"])
-    sole = jnp.asarray(_sole_offsets(), dtype=pos.dtype)
-    feet = pos[:, :, feet_idx, None, :] + jnp.einsum("blfij,pj->blfpi", rot[:, :, feet_idx], sole)
     B, L = p.mask.shape
+    K = len(p.frames)
+    flat = point_positions(
+        tree,
+        _points(p.frames),
+        v.root_pos.reshape(B * L, 3),
+        root_rot.reshape(B * L, 3, 3),
+        v.q.reshape(B * L, -1),
+    ).reshape(B, L, K + 4, 3)
+    robot = flat[:, :, :K]
+    feet = flat[:, :, K:].reshape(B, L, 2, 2, 3)
+    target = p.target * jnp.exp(v.log_scale)[p.scale_index][:, None, None, None]
     rot_flat = root_rot.reshape(B, L, 9)
     return {
-        "absolute": costs.absolute_position(robot, target, p.keypoint_weight, p.mask, w.absolute),
+        "absolute": costs.absolute_position(
+            robot, target, p.keypoint_weight, p.mask, w.absolute, options.robust_delta_m
+        ),
         "relative": costs.relative_position(robot, target, p.pairs, p.mask, w.relative),
         "direction": costs.relative_direction(robot, target, p.pairs, p.mask, w.direction),
         "foot_slip": costs.foot_slip(feet, p.contact, p.mask, w.foot_slip),
+        "ground_slip": costs.ground_slip(
+            feet, p.mask, p.fps, w.ground_slip, options.ground_slip_height_m, options.ground_slip_speed_mps
+        ),
         "contact_height": costs.contact_foot_height(feet, p.contact, p.mask, w.contact_height),
         "floor": costs.floor_penetration(feet.reshape(B, L, -1, 3), p.mask, w.floor),
         "smooth_q": costs.smoothness(v.q, p.mask, w.smooth_q),
@@ -225,6 +270,90 @@ def _loss_terms(
 def _project(v: TrackingVars, lower: jax.Array, upper: jax.Array, lock: jax.Array) -> TrackingVars:
     q = jnp.clip(v.q, lower, upper) * lock
     return replace(v, q=q)
+
+
+def _warm_start(
+    v: TrackingVars,
+    p: TrackingProblem,
+    w: TrackingWeights,
+    tree: KinematicTree,
+    options: SolverOptions,
+    lower: jax.Array,
+    upper: jax.Array,
+    lock: jax.Array,
+) -> TrackingVars:
+    """Per-frame Gauss-Newton on the costs that do not couple frames (the GMR-style IK problem).
+
+    Residuals per frame: absolute keypoints (pseudo-Huber weights re-evaluated each step when
+    ``robust_delta_m`` > 0), posture, floor penetration and contact height of the sole points, with
+    the same weights as the Adam loss. Each step solves ``(JᵀJ + λI) Δ = Jᵀr`` for the root
+    translation, a body-frame root rotation and the joints; joints at a limit whose gradient points
+    outward are held (active set), then the step is projected. The rotation step is added to
+    ``root_rotvec`` (first order in the rotation vector). The scale stays at ``v.log_scale``.
+    """
+    B, L = p.mask.shape
+    N, K, V = B * L, len(p.frames), 6 + v.q.shape[-1]
+    dt = v.q.dtype
+    points = _points(p.frames)
+    scale = jnp.exp(v.log_scale)[p.scale_index]
+    target = (p.target * scale[:, None, None, None]).reshape(N, K, 3)
+    mask = p.mask.reshape(N)
+    kw = jnp.broadcast_to(p.keypoint_weight[:, None], (B, L, K)).reshape(N, K) * (w.absolute * mask)[:, None]
+    contact_w = p.contact.reshape(N, 2) * (w.contact_height * mask)[:, None]
+    floor_w = (w.floor * mask)[:, None]
+    posture2 = jnp.broadcast_to(((w.posture * mask) ** 2)[:, None], (N, V - 6)) * lock
+    diag = jnp.concatenate([jnp.zeros((N, 6), dt), posture2], 1) + options.warmup_damping
+    R0 = p.root_rot0.reshape(N, 3, 3)
+    jac_t = jnp.broadcast_to(jnp.eye(3, dtype=dt), (N, K + 4, 3, 3))
+
+    def step(
+        _: jax.Array, c: tuple[jax.Array, jax.Array, jax.Array]
+    ) -> tuple[jax.Array, jax.Array, jax.Array]:
+        root_pos, rotvec, q = c
+        R = R0 @ so3_exp(rotvec)
+        pos, jac_q = point_jacobian(tree, points, root_pos, R, q)
+        # ∂p_k/∂δ_i = (R e_i) × (p_k − root_pos), laid out (N, P, 3 [component], 3 [i]).
+        jac_r = jnp.swapaxes(
+            jnp.cross(jnp.swapaxes(R, -1, -2)[:, None], (pos - root_pos[:, None])[:, :, None]), -1, -2
+        )
+        J = jnp.concatenate([jac_t, jac_r, jac_q * lock], -1)  # (N, K + 4, 3, V)
+        err = pos[:, :K] - target
+        wk = kw
+        if options.robust_delta_m > 0:
+            wk = wk * costs.robust_factor(jnp.sqrt(jnp.sum(err * err, -1) + 1e-12), options.robust_delta_m)
+        sole_z, J_z = pos[:, K:, 2], J[:, K:, 2]
+        fw = floor_w * (sole_z < 0)
+        low = jnp.argmin(sole_z.reshape(N, 2, 2), -1)[..., None]
+        z_low = jnp.take_along_axis(sole_z.reshape(N, 2, 2), low, -1)[..., 0]
+        J_low = jnp.take_along_axis(J_z.reshape(N, 2, 2, V), low[..., None], 2)[:, :, 0]
+        r = jnp.concatenate([(err * wk[..., None]).reshape(N, 3 * K), fw * sole_z, contact_w * z_low], 1)
+        Jr = jnp.concatenate(
+            [
+                (J[:, :K] * wk[..., None, None]).reshape(N, 3 * K, V),
+                fw[..., None] * J_z,
+                contact_w[..., None] * J_low,
+            ],
+            1,
+        )
+        g = jnp.einsum("nrv,nr->nv", Jr, r)
+        g = g.at[:, 6:].add(posture2 * (q - p.q_nominal))
+        held = ((q <= lower + 1e-6) & (g[:, 6:] > 0)) | ((q >= upper - 1e-6) & (g[:, 6:] < 0)) | (lock == 0)
+        free = jnp.concatenate([jnp.ones((N, 6), dt), 1.0 - held.astype(dt)], 1)
+        H = jnp.einsum("nrv,nrw->nvw", Jr * free[:, None], Jr * free[:, None])
+        H = H + jax.vmap(jnp.diag)(diag)
+        # H is SPD: JᵀJ plus posture plus damping on every diagonal entry.
+        delta = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(H), (g * free)[..., None])[..., 0]
+        return (
+            root_pos - delta[:, :3],
+            rotvec - delta[:, 3:6],
+            jnp.clip(q - delta[:, 6:], lower, upper) * lock,
+        )
+
+    c0 = (v.root_pos.reshape(N, 3), v.root_rotvec.reshape(N, 3), v.q.reshape(N, -1))
+    root_pos, rotvec, q = jax.lax.fori_loop(0, options.warmup_steps, step, c0)
+    return replace(
+        v, root_pos=root_pos.reshape(B, L, 3), root_rotvec=rotvec.reshape(B, L, 3), q=q.reshape(B, L, -1)
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("options",))
@@ -248,7 +377,7 @@ def _solve(
     frames = jnp.maximum(jnp.sum(problem.mask), 1.0)
 
     def loss_fn(v: TrackingVars) -> jax.Array:
-        terms = _loss_terms(v, problem, weights, tree, vel_limit)
+        terms = _loss_terms(v, problem, weights, tree, vel_limit, options)
         return sum(jnp.sum(r * r) for r in terms.values()) / frames  # type: ignore[return-value]
 
     lrs = TrackingVars(
@@ -273,10 +402,11 @@ def _solve(
         v = jax.tree.map(lambda x, mm, ss, lr: x - frac * lr * corr * mm / (jnp.sqrt(ss) + eps), v, m, s, lrs)
         return (_project(v, lower, upper, lock), m, s), loss
 
+    start = _project(init, lower, upper, lock)
+    if options.warmup_steps > 0:
+        start = _warm_start(start, problem, weights, tree, options, lower, upper, lock)
     zeros = jax.tree.map(jnp.zeros_like, init)
-    (final, _, _), losses = jax.lax.scan(
-        step, (_project(init, lower, upper, lock), zeros, zeros), jnp.arange(n)
-    )
+    (final, _, _), losses = jax.lax.scan(step, (start, zeros, zeros), jnp.arange(n))
     return final, losses
 
 
@@ -306,11 +436,16 @@ def solve(
 
 
 def loss_terms(
-    problem: TrackingProblem, vars_: TrackingVars, weights: TrackingWeights | None = None
+    problem: TrackingProblem,
+    vars_: TrackingVars,
+    weights: TrackingWeights | None = None,
+    options: SolverOptions | None = None,
 ) -> dict[str, float]:
     """Each cost's summed squared residual per frame at a solution (diagnostics)."""
     g = embodiment.g1()
-    terms = _loss_terms(vars_, problem, weights or TrackingWeights(), g1_tree(), jnp.asarray(g.vel_limit))
+    terms = _loss_terms(
+        vars_, problem, weights or TrackingWeights(), g1_tree(), jnp.asarray(g.vel_limit), options
+    )
     frames = float(np.maximum(np.asarray(problem.mask).sum(), 1.0))
     return {k: float(jnp.sum(r * r)) / frames for k, r in terms.items()}
 
