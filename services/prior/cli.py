@@ -76,6 +76,88 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(func=_sample)
     _add_eval(ps)
     _add_bench(sub)
+    _add_server(sub, ps)
+
+
+def _add_server(sub: argparse._SubParsersAction, ps: argparse._SubParsersAction) -> None:
+    """``serve prior``, ``prior worker`` and ``bench prior-server`` (docs/prior.md, "Prior server")."""
+    from services.common.cli_groups import add_serve_arguments, subgroup
+
+    serve = subgroup(sub, "serve", "run a service's HTTP API")
+    p = serve.add_parser("prior", help="the prior server: sampling, task templates, reference batches")
+    p.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="PATH|ID",
+        help="checkpoint directory or id under $DREAMCTL_HOME/checkpoints (repeatable; first = default)",
+    )
+    p.add_argument("--threads", type=int, help="torch threads")
+    add_serve_arguments(p, default_port=8102)
+    p.set_defaults(func=_serve)
+
+    w = ps.add_parser("worker", help="run reference-batch jobs from the prior-batch stream")
+    w.add_argument("--threads", type=int, help="torch threads")
+    w.add_argument("--max-jobs", type=int, help="exit after this many jobs (default: until SIGTERM)")
+    w.set_defaults(func=_worker)
+
+    bench = subgroup(sub, "bench", "side-by-side benchmarks against named references")
+    b = bench.add_parser(
+        "prior-server", help="served /v1/samples under concurrency vs offline batched sampling"
+    )
+    b.add_argument("--checkpoint", required=True, metavar="PATH|ID")
+    b.add_argument("--clients", type=int, default=16)
+    b.add_argument("--requests", type=int, default=20, help="requests per client")
+    b.add_argument("--samples", type=int, default=4, help="samples per request")
+    b.add_argument("--length-s", type=float, default=6.0)
+    b.add_argument("--guidance", default="fast")
+    b.add_argument(
+        "--trajectories", action="store_true", help="ask for trajectories too (F_post in both arms)"
+    )
+    b.add_argument("--threads", type=int, help="torch threads of the server and the offline arm")
+    b.add_argument("--port", type=int, default=0, help="server port (0: a free one)")
+    b.set_defaults(func=_bench_server)
+
+
+def _settings_with(args: argparse.Namespace, **fields: object) -> object:
+    from services.common.settings import load_settings
+    from services.prior.config import PriorSettings
+
+    extra = {k: v for k, v in fields.items() if v not in (None, [])}
+    return PriorSettings(**extra) if extra else load_settings(PriorSettings)  # type: ignore[arg-type]
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from services.common.cli_groups import run_app
+
+    settings = _settings_with(args, checkpoints=args.checkpoint, torch_threads=args.threads)
+    return run_app("services.prior.app:create_app", args, settings=settings)
+
+
+def _worker(args: argparse.Namespace) -> int:
+    from services.prior.worker import run_worker
+
+    settings = _settings_with(args, torch_threads=args.threads)
+    run_worker(settings, max_jobs=args.max_jobs)  # type: ignore[arg-type]
+    return 0
+
+
+def _bench_server(args: argparse.Namespace) -> int:
+    from services.prior.bench_server import BenchConfig, bench_prior_server
+
+    cfg = BenchConfig(
+        checkpoint=args.checkpoint,
+        clients=args.clients,
+        requests=args.requests,
+        samples=args.samples,
+        length_s=args.length_s,
+        guidance=args.guidance,
+        trajectories=args.trajectories,
+        threads=args.threads,
+        port=args.port,
+    )
+    bench_prior_server(cfg)
+    return 0
 
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:

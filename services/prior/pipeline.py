@@ -22,6 +22,17 @@ from services.prior.schedule import CosineSchedule
 __all__ = ["PriorPipeline", "SampleOutput", "load_pipeline"]
 
 TextEncoderFn = Callable[[Sequence[str]], torch.Tensor]
+Generators = torch.Generator | Sequence[torch.Generator] | None
+"""One RNG for the whole batch, one per row (a row's noise then does not depend on its batch), or None."""
+
+
+def _randn(shape: tuple[int, ...], generator: Generators) -> torch.Tensor:
+    """Standard normal noise of ``shape`` (B, ...); with one generator per row, row b uses generator b."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return torch.randn(shape, generator=generator)
+    if len(generator) != shape[0]:
+        raise ValueError(f"expected {shape[0]} generators (one per row), got {len(generator)}")
+    return torch.stack([torch.randn(shape[1:], generator=g) for g in generator])
 
 
 @dataclass
@@ -127,7 +138,7 @@ class PriorPipeline:
         preset: GuidancePreset,
         hint: torch.Tensor | None = None,
         hint_mask: torch.Tensor | None = None,
-        generator: torch.Generator | None = None,
+        generator: Generators = None,
     ) -> SampleOutput:
         """Draw one clip per text.
 
@@ -137,7 +148,9 @@ class PriorPipeline:
             preset: Sampler and guidance settings.
             hint: (B, N, 22, 3) targets in the start frame, m, or None.
             hint_mask: (B, N, 22) bool, or None.
-            generator: Seeded RNG for reproducible draws.
+            generator: Seeded RNG for reproducible draws, or one per row (a request's samples then
+                come out the same whatever else shares the batch, up to float rounding and the
+                final refinement's batch-wide early stop).
         """
         t0 = time.perf_counter()
         B = len(texts)
@@ -148,7 +161,7 @@ class PriorPipeline:
         if not guided:
             hint = hint_mask = None
         sched = self._sched(preset.steps)
-        x = torch.randn(B, num_frames, self.mean.numel(), generator=generator)
+        x = _randn((B, num_frames, self.mean.numel()), generator)
         for i in reversed(range(len(sched))):
             t = int(sched.timesteps[i])
             x0 = self._predict_x0(x, t, emb, fmask, hint, hint_mask, preset.cfg_scale)
@@ -161,7 +174,7 @@ class PriorPipeline:
                 if guided and preset.target == "mean":
                     scale = preset.step_scale / hint.shape[2] * max(var, preset.min_variance)  # type: ignore[union-attr]
                     mean = self._guide_mean(mean, hint, hint_mask, iters, scale)
-                noise = torch.randn(x.shape, generator=generator) if i > 0 else torch.zeros_like(x)
+                noise = _randn(tuple(x.shape), generator) if i > 0 else torch.zeros_like(x)
                 x = mean + (var**0.5) * noise
             else:
                 a = float(sched.alphas_cumprod[i])

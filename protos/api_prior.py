@@ -1,0 +1,422 @@
+"""HTTP schemas of the prior server: sampling requests, task listings, reference batches.
+
+Frames and units follow DESIGN.md: constraint positions are in the clip's *start frame* (z up,
+facing +x, pelvis above the origin at t = 0, floor at z = 0), metres; frame indices count 20 fps
+frames from t = 0; quaternions are w, x, y, z.
+
+``POST /v1/samples`` (synchronous, small)::
+
+    {"text": "a person punches forward with the right hand", "length_s": 6.0,
+     "constraints": [{"keypoint": "right_wrist", "frames": [100], "xyz": [0.45, -0.1, 1.1]}],
+     "num_samples": 4, "seed": 0, "guidance": "fast",
+     "filters": [{"name": "root_height"}], "return": ["trajectory", "keypoints"]}
+
+Its JSON answer is :class:`SampleResponse`. With ``Accept: application/x-npz`` the answer is one
+``.npz`` (:data:`SAMPLES_NPZ_SCHEMA`) holding, for S samples of T frames: ``root_pos`` (S, T, 3),
+``root_quat`` (S, T, 4), ``joint_pos`` (S, T, 29), ``hand_state`` (S, T, 2) when trajectories were
+asked for; ``keypoints`` (S, T, 22, 3) and ``features`` (S, T, 263) when asked for;
+``constraint_error_m`` (S,); ``joint_names`` (29,), ``fps`` (), ``schema`` () and ``summary`` ()
+— the JSON :class:`SampleResponse` without its arrays.
+
+``POST /v1/batches`` (:class:`CreateBatchRequest`) starts a reference batch on the
+``prior-batch`` stream; ``GET /v1/batches/{id}`` is :class:`BatchStatus`; ``GET
+/v1/batches/{id}/trajectories?offset=&limit=`` is a :class:`TrajectoryPage`, or with ``Accept:
+application/x-npz`` one ``.npz`` (:data:`PAGE_NPZ_SCHEMA`): ``index`` (P,), ``root_pos`` (P, T, 3),
+``root_quat`` (P, T, 4), ``joint_pos`` (P, T, 29), ``hand_state`` (P, T, 2), ``joint_names``, ``fps``,
+``schema``, ``items`` () — JSON list of ``{index, instance, filters}`` — and ``page`` () — JSON
+``{batch, offset, limit, total, next_offset}``. A finished batch is an immutable artifact
+``<home>/batches/<id>/`` (``manifest.json`` + ``trajectories/NNNNNN.npz`` RobotTrajectory files,
+each with its task instance in ``meta["task"]`` and its filter verdicts in ``meta["filters"]``).
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from protos.embodiment import FEATURE_KEYPOINT_NAMES
+from protos.motion import FEATURE_FPS, MAX_FRAMES
+from protos.tasks import FilterSpec, TaskName
+
+__all__ = [
+    "BATCH_MANIFEST_SCHEMA",
+    "MAX_CONSTRAINTS",
+    "MAX_LENGTH_S",
+    "MAX_SAMPLES_PER_REQUEST",
+    "NPZ_MEDIA_TYPE",
+    "PAGE_NPZ_SCHEMA",
+    "SAMPLES_NPZ_SCHEMA",
+    "BatchCreated",
+    "BatchStatus",
+    "BatchTrajectory",
+    "ConstraintError",
+    "ConstraintSpec",
+    "CreateBatchRequest",
+    "FilterResult",
+    "GuidanceName",
+    "KeypointName",
+    "ModelInfo",
+    "ModelList",
+    "ReturnField",
+    "SampleRequest",
+    "SampleResponse",
+    "SampleResult",
+    "SampleTimings",
+    "TaskInfo",
+    "TaskList",
+    "TrajectoryArrays",
+    "TrajectoryPage",
+    "num_frames_of",
+]
+
+NPZ_MEDIA_TYPE = "application/x-npz"
+"""``Accept`` value that asks for ``.npz`` instead of JSON."""
+SAMPLES_NPZ_SCHEMA = "dreamctl.prior_samples/1"
+"""``schema`` entry of a ``/v1/samples`` npz answer."""
+PAGE_NPZ_SCHEMA = "dreamctl.prior_batch_page/1"
+"""``schema`` entry of a ``/v1/batches/{id}/trajectories`` npz page."""
+BATCH_MANIFEST_SCHEMA = "dreamctl.prior_batch/1"
+"""``schema`` of a batch artifact's ``manifest.json``."""
+
+MAX_LENGTH_S = MAX_FRAMES / FEATURE_FPS
+"""Longest clip, s: 200 frames at 20 fps (the prior's limit, DESIGN.md)."""
+MAX_SAMPLES_PER_REQUEST = 16
+"""Most samples one synchronous request may ask for (bigger jobs are batches); servers may set less."""
+MAX_CONSTRAINTS = 64
+"""Most constraint entries per request."""
+
+KeypointName = Literal[FEATURE_KEYPOINT_NAMES]  # type: ignore[valid-type]
+"""One of the 22 feature keypoints (``protos.embodiment.FEATURE_KEYPOINT_NAMES``)."""
+GuidanceName = Literal["fast", "omnicontrol"]
+"""Guidance presets (``services.prior.guidance.PRESETS``; a test keeps the two in step)."""
+ReturnField = Literal["trajectory", "keypoints", "features"]
+"""What a sample answer carries besides its errors and verdicts."""
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Xyz = tuple[Finite, Finite, Finite]
+_FROZEN = ConfigDict(frozen=True, extra="forbid")
+
+
+def num_frames_of(length_s: float) -> int:
+    """Frames of a clip of ``length_s`` seconds at 20 fps (at least 2)."""
+    return max(2, round(length_s * FEATURE_FPS))
+
+
+class ConstraintSpec(BaseModel):
+    """One keypoint held at positions over frames (start frame, m)."""
+
+    model_config = _FROZEN
+
+    keypoint: KeypointName
+    """Feature keypoint name, e.g. ``right_wrist``."""
+    frames: list[Annotated[int, Field(ge=0)]] | None = Field(
+        default=None, min_length=1, max_length=MAX_FRAMES
+    )
+    """Frame indices (20 fps); give either ``frames`` or ``frame_range``."""
+    frame_range: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]] | None = None
+    """``[first, last]`` frames, both included."""
+    xyz: Xyz | list[Xyz] = Field(union_mode="left_to_right")
+    """One position for every frame, or one per frame."""
+    space: Literal["start"] = "start"
+    """Frame of the positions: the clip's start frame (the only one supported)."""
+
+    @model_validator(mode="after")
+    def _frames_and_positions(self) -> ConstraintSpec:
+        if (self.frames is None) == (self.frame_range is None):
+            raise ValueError("give exactly one of frames or frame_range")
+        if self.frame_range is not None and self.frame_range[1] < self.frame_range[0]:
+            raise ValueError(f"frame_range {list(self.frame_range)} is empty (last < first)")
+        n = len(self.frame_list)
+        if isinstance(self.xyz, list) and len(self.xyz) not in (1, n):
+            raise ValueError(f"xyz: give one position or {n} (one per frame), got {len(self.xyz)}")
+        return self
+
+    @property
+    def frame_list(self) -> tuple[int, ...]:
+        """The frames as a tuple."""
+        if self.frames is not None:
+            return tuple(self.frames)
+        assert self.frame_range is not None
+        return tuple(range(self.frame_range[0], self.frame_range[1] + 1))
+
+    @property
+    def positions(self) -> tuple[tuple[float, float, float], ...]:
+        """One position, or one per frame."""
+        return (self.xyz,) if isinstance(self.xyz, tuple) else tuple(self.xyz)
+
+
+class SampleRequest(BaseModel):
+    """Body of ``POST /v1/samples``."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
+
+    text: str = Field(min_length=1, max_length=512)
+    """Text prompt (not blank)."""
+    length_s: Finite = Field(default=6.0, gt=0.0, le=MAX_LENGTH_S)
+    """Clip length, s (≤ 10: 200 frames at 20 fps)."""
+    constraints: list[ConstraintSpec] = Field(default_factory=list, max_length=MAX_CONSTRAINTS)
+    """Spatio-temporal prompts; frames must lie inside the clip."""
+    num_samples: int = Field(default=1, ge=1, le=MAX_SAMPLES_PER_REQUEST)
+    """Samples to draw."""
+    seed: int = Field(default=0, ge=0, le=2**63 - 1)
+    """Sample j of this request draws its noise from a generator seeded by (seed, j), whatever else
+    shares its forward pass."""
+    guidance: GuidanceName = "fast"
+    """Sampling / guidance preset."""
+    model: str | None = Field(default=None, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+    """Registered model id (``GET /v1/models``); the server's default when omitted."""
+    filters: list[FilterSpec] = Field(default_factory=list, max_length=16)
+    """Filters to judge each trajectory by (those that need no task instance: ``root_height``,
+    ``foot_slip``, ``foot_stability``, ``root_yaw``, ``joint_limits``, ``joint_velocity``)."""
+    return_: list[ReturnField] = Field(default=["trajectory", "keypoints"], alias="return", max_length=3)
+    """What to send back per sample; without ``trajectory`` F_post is skipped (and so are filters)."""
+
+    @field_validator("text")
+    @classmethod
+    def _not_blank(cls, v: str) -> str:
+        if not v.strip():
+            raise ValueError("must not be blank")
+        return v
+
+    @property
+    def num_frames(self) -> int:
+        """Clip length in frames."""
+        return num_frames_of(self.length_s)
+
+
+class TrajectoryArrays(BaseModel):
+    """A RobotTrajectory (``protos.trajectory``, schema ``dreamctl.robot_trajectory/1``) as JSON arrays."""
+
+    fps: float
+    """Frame rate, Hz."""
+    joint_names: list[str]
+    """The 29 G1 joints in Menagerie order."""
+    root_pos: list[list[float]]
+    """(T, 3) pelvis position, m, start frame."""
+    root_quat: list[list[float]]
+    """(T, 4) pelvis orientation, w x y z."""
+    joint_pos: list[list[float]]
+    """(T, 29) joint angles, rad."""
+    hand_state: list[list[float]] | None = None
+    """(T, 2) left, right; 1 = closed."""
+    text: str = ""
+    """Prompt."""
+
+
+class ConstraintError(BaseModel):
+    """How far one constraint's keypoint ended up from its targets."""
+
+    index: int
+    """Index into the request's ``constraints``."""
+    keypoint: str
+    """Constrained keypoint."""
+    mean_m: float
+    """Mean distance over its frames, m (decoded keypoints of the generated features)."""
+    max_m: float
+    """Largest distance, m."""
+
+
+class FilterResult(BaseModel):
+    """One filter's verdict (``services.prior.filters.FilterVerdict``)."""
+
+    name: str
+    passed: bool
+    value: float | None
+    threshold: float | None
+    reason: str
+
+
+class SampleResult(BaseModel):
+    """One generated sample."""
+
+    index: int
+    """Row in the request, 0..num_samples-1."""
+    constraint_error_m: float
+    """Mean L2 over every constrained entry, m (OmniControl's Avg. err), 0 when unconstrained."""
+    constraint_errors: list[ConstraintError]
+    """Per constraint."""
+    f_post_error_m: float | None = None
+    """Mean distance between the G1's keypoints after F_post and the decoded ones, m."""
+    filters: list[FilterResult] = Field(default_factory=list)
+    """Verdicts of the requested filters on the F_post trajectory."""
+    kept: bool | None = None
+    """Whether every filter passed (None: no filters ran)."""
+    trajectory: TrajectoryArrays | None = None
+    """The executable G1 motion, when asked for."""
+    keypoints: list[list[list[float]]] | None = None
+    """(T, 22, 3) decoded keypoints, start frame, when asked for."""
+    features: list[list[float]] | None = None
+    """(T, 263) raw features, when asked for."""
+
+
+class SampleTimings(BaseModel):
+    """Where the time of a request went, s."""
+
+    queue_s: float
+    """Waiting for its forward pass (batching window included)."""
+    sample_s: float
+    """The shared diffusion pass (text encoding + denoising)."""
+    f_post_s: float
+    """F_post of the batch."""
+    filters_s: float
+    """Filters of this request."""
+    total_s: float
+    """Arrival to answer."""
+    batch_samples: int
+    """Samples in the shared forward pass (this request's and others')."""
+    batch_requests: int
+    """Requests that shared it."""
+
+
+class SampleResponse(BaseModel):
+    """Answer of ``POST /v1/samples``."""
+
+    model: str
+    """Model id used."""
+    guidance: str
+    """Preset used."""
+    seed: int
+    num_frames: int
+    fps: float
+    samples: list[SampleResult]
+    timings: SampleTimings
+
+
+class ModelInfo(BaseModel):
+    """A registered prior checkpoint."""
+
+    id: str
+    """Id used in requests."""
+    path: str
+    """Checkpoint directory."""
+    default: bool
+    """Used when a request names no model."""
+    step: int
+    """Training step of the checkpoint."""
+    text_encoder: str
+    config: dict[str, Any]
+    """Model architecture (``ModelConfig``)."""
+
+
+class ModelList(BaseModel):
+    """``GET /v1/models``."""
+
+    models: list[ModelInfo]
+
+
+class TaskInfo(BaseModel):
+    """A task template (``services.prior.tasks``)."""
+
+    name: str
+    text: str
+    """Text prompt (appendix, verbatim)."""
+    num_frames: int
+    """Default clip length, frames at 20 fps."""
+    min_num_frames: int
+    """Shortest clip that holds its events."""
+    pre_filters: list[FilterSpec]
+    filters: list[FilterSpec]
+    config: dict[str, Any]
+    """Every field of the template (its distributions), JSON."""
+
+
+class TaskList(BaseModel):
+    """``GET /v1/tasks``."""
+
+    tasks: list[TaskInfo]
+
+
+class CreateBatchRequest(BaseModel):
+    """Body of ``POST /v1/batches``: draw task instances until ``count`` pass every filter."""
+
+    model_config = _FROZEN
+
+    task: TaskName
+    """Task template name."""
+    count: int = Field(ge=1, le=2000)
+    """Valid (accepted) trajectories wanted."""
+    seed: int = Field(default=0, ge=0, le=2**63 - 1)
+    """Round r draws its task instances and noise from (seed, r): reruns give the same batch."""
+    model: str | None = Field(default=None, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+    """Registered model id; the server's default when omitted."""
+    max_samples: int | None = Field(default=None, ge=1, le=200_000)
+    """Sample budget: stop after this many draws even if ``count`` is not reached (default 20 × count)."""
+    num_frames: int | None = Field(default=None, ge=2, le=MAX_FRAMES)
+    """Clip length; the template's ``num_frames`` when omitted (must be ≥ its ``min_num_frames``)."""
+    guidance: GuidanceName = "fast"
+    """Sampling / guidance preset."""
+    round_size: int = Field(default=8, ge=1, le=64)
+    """Samples drawn per forward pass (one round = one stored, atomic unit of work)."""
+
+    @property
+    def budget(self) -> int:
+        """``max_samples`` or its default."""
+        return self.max_samples if self.max_samples is not None else 20 * self.count
+
+
+class BatchCreated(BaseModel):
+    """Answer of ``POST /v1/batches`` (201 new, 200 when the same request already exists)."""
+
+    id: str
+    """Batch id: the task and a hash of the request, so the same request is the same batch."""
+    status: str
+    """Job status."""
+    created: bool
+    """False when the batch already existed."""
+
+
+class BatchStatus(BaseModel):
+    """``GET /v1/batches/{id}``."""
+
+    id: str
+    task: str
+    status: Literal["queued", "running", "succeeded", "failed", "dead", "cancelled"]
+    """Job status (``protos.jobs.JobStatus``); ``succeeded`` means the artifact is committed."""
+    model: str
+    request: CreateBatchRequest
+    count: int
+    """Wanted."""
+    accepted: int
+    """Accepted so far (capped at ``count`` once finished)."""
+    sampled: int
+    """Samples drawn so far."""
+    budget: int
+    """Sample budget."""
+    rounds: int
+    """Rounds stored."""
+    acceptance_rate: float | None
+    """accepted / sampled over the rounds stored (None before the first)."""
+    rejections: dict[str, int]
+    """Per filter: clips that failed it (a clip failing two filters counts in both)."""
+    complete: bool
+    """Finished with ``count`` accepted trajectories (False: budget ran out first, or not finished)."""
+    progress: float
+    error: str | None = None
+    created_at: datetime | None = None
+    finished_at: datetime | None = None
+
+
+class BatchTrajectory(BaseModel):
+    """One accepted trajectory of a batch."""
+
+    index: int
+    """0..accepted-1, stable."""
+    trajectory: TrajectoryArrays
+    instance: dict[str, Any]
+    """The ``protos.tasks.TaskInstance`` it was sampled for (scene, targets, hand schedule)."""
+    filters: list[FilterResult]
+    """Verdicts (all passed)."""
+
+
+class TrajectoryPage(BaseModel):
+    """``GET /v1/batches/{id}/trajectories``."""
+
+    batch: str
+    offset: int
+    limit: int
+    total: int
+    next_offset: int | None
+    """Offset of the next page, None at the end."""
+    items: list[BatchTrajectory]

@@ -1,0 +1,358 @@
+"""HTTP routes of the prior server (``dreamctl serve prior``). Routes only.
+
+``GET /v1/models``, ``GET /v1/tasks[/{name}]``, ``POST /v1/samples`` (dynamic batching,
+``services.prior.batcher``), ``POST /v1/batches``, ``GET /v1/batches/{id}`` and
+``GET /v1/batches/{id}/trajectories``. Schemas: ``protos.api_prior``; batch work is done by
+``dreamctl prior worker`` processes, this process only talks to Redis and the store for batches.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import threading
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Annotated, Any
+
+import numpy as np
+import redis
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from prometheus_client import Counter, Gauge, Histogram
+from pydantic_core import to_jsonable_python
+
+from protos.api import ErrorBody
+from protos.api_prior import (
+    NPZ_MEDIA_TYPE,
+    PAGE_NPZ_SCHEMA,
+    BatchCreated,
+    BatchStatus,
+    BatchTrajectory,
+    CreateBatchRequest,
+    ModelList,
+    SampleRequest,
+    SampleResponse,
+    TaskInfo,
+    TaskList,
+    TrajectoryPage,
+)
+from protos.embodiment import JOINT_NAMES
+from protos.motion import FEATURE_FPS
+from services.common.app import create_app as create_service_app
+from services.common.app import metrics_registry, settings_dependency
+from services.common.artifacts import ArtifactStore, validate_artifact_id
+from services.common.redis_server import connect
+from services.common.settings import load_settings
+from services.prior.batcher import DynamicBatcher, QueueFull
+from services.prior.batches import BatchesService
+from services.prior.config import PriorSettings
+from services.prior.models import ModelRegistry
+from services.prior.serving import (
+    FilterResult,
+    Prepared,
+    answer,
+    answer_npz,
+    prepare,
+    run_batch,
+    trajectory_arrays,
+)
+from services.prior.tasks import TASKS, TaskTemplate
+
+__all__ = ["create_app", "router"]
+
+SettingsDep = Annotated[PriorSettings, Depends(settings_dependency(PriorSettings))]
+_lock = threading.Lock()
+
+
+def get_registry(request: Request) -> ModelRegistry:
+    """The app's model registry."""
+    registry: ModelRegistry = request.app.state.registry
+    return registry
+
+
+def get_batcher(request: Request) -> DynamicBatcher:
+    """The app's dynamic batcher."""
+    batcher: DynamicBatcher = request.app.state.batcher
+    return batcher
+
+
+def get_batches(request: Request, settings: SettingsDep) -> BatchesService:
+    """The app's ``BatchesService``, connected to Redis on first use."""
+    with _lock:
+        service: BatchesService | None = getattr(request.app.state, "batches", None)
+        if service is None:
+            client = connect(settings.redis_url, settings.home)
+            service = BatchesService(settings, client, ArtifactStore.from_settings(settings))
+            request.app.state.batches = service
+        return service
+
+
+RegistryDep = Annotated[ModelRegistry, Depends(get_registry)]
+BatcherDep = Annotated[DynamicBatcher, Depends(get_batcher)]
+BatchesDep = Annotated[BatchesService, Depends(get_batches)]
+
+router = APIRouter()
+
+
+def _wants_npz(request: Request) -> bool:
+    return NPZ_MEDIA_TYPE in request.headers.get("accept", "")
+
+
+_NPZ_RESPONSE: dict[int | str, dict[str, Any]] = {200: {"content": {NPZ_MEDIA_TYPE: {}}}}
+
+
+@router.get("/models", response_model=ModelList, tags=["models"])
+def list_models(registry: RegistryDep) -> ModelList:
+    """Registered checkpoints; the first is the default."""
+    return ModelList(models=registry.info())
+
+
+def _task_info(t: TaskTemplate) -> TaskInfo:
+    return TaskInfo(
+        name=t.name,
+        text=t.text,
+        num_frames=t.num_frames,
+        min_num_frames=t.min_num_frames,
+        pre_filters=list(t.pre_filters),
+        filters=list(t.filters),
+        config=to_jsonable_python(t),
+    )
+
+
+@router.get("/tasks", response_model=TaskList, tags=["tasks"])
+def list_tasks() -> TaskList:
+    """The eight task templates with their prompts, lengths and filters."""
+    return TaskList(tasks=[_task_info(t) for t in TASKS.values()])
+
+
+@router.get("/tasks/{name}", response_model=TaskInfo, tags=["tasks"])
+def get_task_info(name: str) -> TaskInfo:
+    """One task template."""
+    if name not in TASKS:
+        raise HTTPException(
+            404, {"message": f"no task {name!r}; known: {', '.join(TASKS)}", "code": "not_found"}
+        )
+    return _task_info(TASKS[name])
+
+
+@router.post(
+    "/samples",
+    response_model=SampleResponse,
+    tags=["samples"],
+    responses={**_NPZ_RESPONSE, 429: {"model": ErrorBody, "description": "Too Many Requests"}},
+)
+async def create_samples(
+    body: SampleRequest, request: Request, registry: RegistryDep, batcher: BatcherDep, settings: SettingsDep
+) -> Response:
+    """Sample synchronously (batched with concurrent requests of the same model, preset and length)."""
+    model = registry.get(body.model, "body.model")
+    prepared = prepare(body, model.id, settings.max_samples_per_request)
+    try:
+        outcome = await batcher.submit(prepared)
+    except QueueFull:
+        raise HTTPException(
+            429,
+            {"message": f"{batcher.depth} requests are waiting; retry later", "code": "too_many_requests"},
+            headers={"Retry-After": str(settings.retry_after_s)},
+        ) from None
+    response = await run_in_threadpool(answer, prepared, outcome)
+    _observe(request.app, prepared, response)
+    if _wants_npz(request):
+        data = await run_in_threadpool(answer_npz, prepared, outcome, response)
+        return Response(data, media_type=NPZ_MEDIA_TYPE)
+    return Response(response.model_dump_json(), media_type="application/json")
+
+
+@router.post(
+    "/batches",
+    response_model=BatchCreated,
+    status_code=201,
+    tags=["batches"],
+    responses={200: {"model": BatchCreated}},
+)
+def create_batch(
+    body: CreateBatchRequest, registry: RegistryDep, service: BatchesDep, response: Response
+) -> BatchCreated:
+    """Queue a reference batch (idempotent: the same request answers 200 with the same id)."""
+    created = service.create(body, registry.get(body.model, "body.model"))
+    if not created.created:
+        response.status_code = 200
+    return created
+
+
+def _not_found(bid: str) -> HTTPException:
+    return HTTPException(404, {"message": f"no batch {bid!r}", "code": "not_found", "field": "batch_id"})
+
+
+@router.get("/batches/{batch_id}", response_model=BatchStatus, tags=["batches"])
+def get_batch(batch_id: str, service: BatchesDep, request: Request) -> BatchStatus:
+    """Progress, acceptance rate and per-filter rejection counts."""
+    validate_artifact_id(batch_id, "batch_id")
+    try:
+        status = service.status(batch_id)
+    except KeyError:
+        raise _not_found(batch_id) from None
+    if status.acceptance_rate is not None:
+        request.app.state.prior_metrics["acceptance"].labels(task=status.task).set(status.acceptance_rate)
+    return status
+
+
+@router.get(
+    "/batches/{batch_id}/trajectories",
+    response_model=TrajectoryPage,
+    tags=["batches"],
+    responses={**_NPZ_RESPONSE, 409: {"model": ErrorBody, "description": "Conflict"}},
+)
+def get_batch_trajectories(
+    batch_id: str,
+    service: BatchesDep,
+    request: Request,
+    offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+    limit: Annotated[int, Query(ge=1, le=100)] = 20,
+) -> Response:
+    """A page of a finished batch's accepted trajectories (JSON, or npz for ``Accept: application/x-npz``)."""
+    validate_artifact_id(batch_id, "batch_id")
+    try:
+        total, rows = service.page(batch_id, offset, limit)
+    except KeyError:
+        raise _not_found(batch_id) from None
+    except LookupError:
+        raise HTTPException(
+            409,
+            {"message": f"batch {batch_id!r} is not finished yet", "code": "not_ready", "field": "batch_id"},
+        ) from None
+    nxt = offset + len(rows) if offset + len(rows) < total else None
+    items = [
+        BatchTrajectory(
+            index=i,
+            trajectory=trajectory_arrays(t),
+            instance=dict(t.meta.get("task", {})),
+            filters=[FilterResult.model_validate(f) for f in t.meta.get("filters", [])],
+        )
+        for i, t in rows
+    ]
+    page = TrajectoryPage(
+        batch=batch_id, offset=offset, limit=limit, total=total, next_offset=nxt, items=items
+    )
+    if _wants_npz(request):
+        return Response(_page_npz(page, rows), media_type=NPZ_MEDIA_TYPE)
+    return Response(page.model_dump_json(), media_type="application/json")
+
+
+def _page_npz(page: TrajectoryPage, rows: list[tuple[int, Any]]) -> bytes:
+    ts = [t for _, t in rows]
+    T = ts[0].num_frames if ts else 0
+    arrays = {
+        "schema": np.array(PAGE_NPZ_SCHEMA),
+        "fps": np.array(FEATURE_FPS),
+        "joint_names": np.array(JOINT_NAMES),
+        "index": np.array([i for i, _ in rows], dtype=np.int64),
+        "root_pos": np.stack([t.root_pos for t in ts]) if ts else np.zeros((0, T, 3)),
+        "root_quat": np.stack([t.root_quat for t in ts]) if ts else np.zeros((0, T, 4)),
+        "joint_pos": np.stack([t.joint_pos for t in ts]) if ts else np.zeros((0, T, len(JOINT_NAMES))),
+        "hand_state": np.stack([t.hand_state for t in ts]) if ts else np.zeros((0, T, 2)),
+        "items": np.array(
+            json.dumps(
+                [
+                    {"index": i.index, "instance": i.instance, "filters": [f.model_dump() for f in i.filters]}
+                    for i in page.items
+                ]
+            )
+        ),
+        "page": np.array(
+            json.dumps(page.model_dump(include={"batch", "offset", "limit", "total", "next_offset"}))
+        ),
+    }
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)  # type: ignore[arg-type]
+    return buf.getvalue()
+
+
+def _metrics(app: FastAPI) -> dict[str, Any]:
+    reg = metrics_registry(app)
+    return {
+        "batch_samples": Histogram(
+            "dreamctl_prior_batch_samples",
+            "Samples per shared forward pass.",
+            buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256),
+            registry=reg,
+        ),
+        "batch_requests": Histogram(
+            "dreamctl_prior_batch_requests",
+            "Requests sharing one forward pass.",
+            buckets=(1, 2, 4, 8, 16, 32, 64),
+            registry=reg,
+        ),
+        "latency": Histogram(
+            "dreamctl_prior_sample_request_seconds",
+            "Arrival to answer of POST /v1/samples, s.",
+            buckets=(0.05, 0.1, 0.25, 0.5, 1, 2, 4, 8, 16, 32, 64),
+            registry=reg,
+        ),
+        "verdicts": Counter(
+            "dreamctl_prior_filter_verdicts",
+            "Filter verdicts on served samples.",
+            ["filter", "passed"],
+            registry=reg,
+        ),
+        "acceptance": Gauge(
+            "dreamctl_prior_batch_acceptance_rate",
+            "Acceptance rate of the last batch read, per task.",
+            ["task"],
+            registry=reg,
+        ),
+        "queue": Gauge("dreamctl_prior_queue_depth", "Sampling requests waiting for a pass.", registry=reg),
+    }
+
+
+def _observe(app: FastAPI, prepared: Prepared, response: SampleResponse) -> None:
+    m = app.state.prior_metrics
+    m["latency"].observe(response.timings.total_s)
+    for s in response.samples:
+        for v in s.filters:
+            m["verdicts"].labels(filter=v.name, passed=str(v.passed).lower()).inc()
+
+
+def create_app(settings: PriorSettings | None = None) -> FastAPI:
+    """The prior server app (``dreamctl serve prior``)."""
+    settings = settings or load_settings(PriorSettings)
+    store = ArtifactStore.from_settings(settings)
+    registry = ModelRegistry(store, settings.checkpoints)
+    clients: list[redis.Redis] = []
+
+    def run(items: list[Prepared]) -> Any:
+        return run_batch(registry.pipeline(items[0].model), items)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        metrics = app.state.prior_metrics
+
+        def on_batch(samples: int, requests: int) -> None:
+            metrics["batch_samples"].observe(samples)
+            metrics["batch_requests"].observe(requests)
+
+        batcher = DynamicBatcher(
+            run, settings.batch_window_ms / 1000, settings.max_batch_samples, settings.max_queue, on_batch
+        )
+        metrics["queue"].set_function(lambda: batcher.depth)
+        batcher.start()
+        app.state.batcher = batcher
+        try:
+            yield
+        finally:
+            await batcher.stop()
+
+    def ready() -> bool:
+        if not clients:
+            clients.append(connect(settings.redis_url, settings.home))
+        return bool(clients[0].ping())
+
+    if settings.torch_threads:
+        import torch
+
+        torch.set_num_threads(settings.torch_threads)
+    app = create_service_app("prior", settings, [router], readiness=ready, lifespan=lifespan)
+    app.state.registry = registry
+    app.state.prior_metrics = _metrics(app)
+    return app

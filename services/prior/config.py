@@ -1,0 +1,56 @@
+"""Settings of the prior server and its batch workers (env ``DREAMCTL_PRIOR_*``)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from pydantic import Field, field_validator
+from pydantic_settings import NoDecode
+
+from protos.api_prior import MAX_SAMPLES_PER_REQUEST
+from services.common.settings import CommonSettings
+
+__all__ = ["QUEUE_KIND", "PriorSettings"]
+
+QUEUE_KIND = "prior-batch"
+"""The job stream of reference batches (DESIGN.md: one stream per job kind)."""
+
+
+class PriorSettings(CommonSettings):
+    """Prior service settings; its own fields read ``DREAMCTL_PRIOR_<FIELD>``."""
+
+    model_config = CommonSettings.model_config | {"env_prefix": "DREAMCTL_PRIOR_"}
+
+    checkpoints: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    """Checkpoints to register: directories or ids under ``<home>/checkpoints`` (comma-separated in
+    the environment; ``--checkpoint`` on the command line). The first is the default model."""
+    batch_window_ms: float = Field(default=10.0, ge=0.0, le=1000.0)
+    """How long the first request of a forward pass waits for others to share it, ms: 10 ms is
+    small next to one pass (~0.5 s for 4 samples of 6 s on a 2-core CPU), large enough to catch
+    clients that fire together."""
+    max_batch_samples: int = Field(default=64, ge=1, le=1024)
+    """Most samples in one shared forward pass (memory and latency bound)."""
+    max_queue: int = Field(default=64, ge=1, le=10_000)
+    """Requests waiting for a forward pass beyond which new ones get 429."""
+    retry_after_s: int = Field(default=1, ge=1, le=3600)
+    """``Retry-After`` of a 429, s."""
+    max_samples_per_request: int = Field(default=MAX_SAMPLES_PER_REQUEST, ge=1, le=MAX_SAMPLES_PER_REQUEST)
+    """Most samples per synchronous request."""
+    torch_threads: int | None = Field(default=None, ge=1, le=256)
+    """torch intra-op threads of the server / worker (None: torch's choice)."""
+    queue_prefix: str = Field(default="dreamctl", pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+    """Prefix of every Redis key of the service (tests use their own to share one server)."""
+    claim_idle_ms: int = Field(default=60_000, ge=100)
+    """A batch job whose worker stopped heartbeating this long is re-claimed, ms (a round is
+    stored atomically, so the new worker resumes after the last stored round)."""
+    max_attempts: int = Field(default=3, ge=1, le=100)
+    """Attempts per batch job before it is dead-lettered."""
+    block_ms: int = Field(default=2000, ge=10, le=60_000)
+    """How long a worker's read waits for a job, ms (also how quickly it notices a stop signal)."""
+
+    @field_validator("checkpoints", mode="before")
+    @classmethod
+    def _split(cls, value: object) -> object:
+        if isinstance(value, str):
+            return [v.strip() for v in value.split(",") if v.strip()]
+        return value
