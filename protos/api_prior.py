@@ -349,6 +349,9 @@ class CreateBatchRequest(BaseModel):
     """Sampling / guidance preset."""
     round_size: int = Field(default=8, ge=1, le=64)
     """Samples drawn per forward pass (one round = one stored, atomic unit of work)."""
+    filters: list[FilterSpec] | None = Field(default=None, max_length=16)
+    """Filters to run after post-optimisation instead of the template's (``GET /v1/tasks``); the
+    template's pre-filters always run. None: the template's."""
 
     @property
     def budget(self) -> int:

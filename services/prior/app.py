@@ -72,8 +72,10 @@ def get_registry(request: Request) -> ModelRegistry:
 
 
 def get_batcher(request: Request) -> DynamicBatcher:
-    """The app's dynamic batcher."""
-    batcher: DynamicBatcher = request.app.state.batcher
+    """The app's dynamic batcher (started by the app's lifespan; 503 before)."""
+    batcher: DynamicBatcher | None = getattr(request.app.state, "batcher", None)
+    if batcher is None:
+        raise HTTPException(503, {"message": "the sampler is not running yet", "code": "unavailable"})
     return batcher
 
 
@@ -348,6 +350,9 @@ def create_app(settings: PriorSettings | None = None) -> FastAPI:
             clients.append(connect(settings.redis_url, settings.home))
         return bool(clients[0].ping())
 
+    from services.prior.worker import enable_jax_cache
+
+    enable_jax_cache(settings.compilation_cache)
     if settings.torch_threads:
         import torch
 

@@ -24,6 +24,7 @@ from protos.trajectory import RobotTrajectory
 from services.common.artifacts import ArtifactKind, ArtifactStore, atomic_write_json
 from services.common.queue import JobQueue
 from services.prior.config import QUEUE_KIND, PriorSettings
+from services.prior.filters import Filter
 from services.prior.models import RegisteredModel
 from services.prior.rounds import read_rounds, round_files
 from services.prior.tasks import get_task
@@ -74,6 +75,12 @@ class BatchesService:
             raise InvalidInput(
                 "body.num_frames", f"{request.task} needs at least {template.min_num_frames} frames, got {T}"
             )
+        for i, spec in enumerate(request.filters or ()):
+            try:
+                Filter(spec.name, spec.params)
+            except InvalidInput as exc:
+                sub = exc.field.removeprefix("filters.").removeprefix(f"{spec.name}.")
+                raise InvalidInput(f"body.filters.{i}.{sub}", exc.reason) from None
         bid = batch_id(request, model.id)
         existing = self.queue.get(bid)
         if existing is not None or self.store.exists(ArtifactKind.BATCHES, bid):

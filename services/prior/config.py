@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated
 
 from pydantic import Field, field_validator
@@ -47,6 +48,15 @@ class PriorSettings(CommonSettings):
     """Attempts per batch job before it is dead-lettered."""
     block_ms: int = Field(default=2000, ge=10, le=60_000)
     """How long a worker's read waits for a job, ms (also how quickly it notices a stop signal)."""
+
+    jax_cache_dir: Path | None = None
+    """JAX's persistent compilation cache (F_post and post-optimisation); None = ``<home>/cache/jax``,
+    the directory retargeting uses. Shared by processes, so only the first one compiles."""
+
+    @property
+    def compilation_cache(self) -> Path:
+        """The JAX cache directory in force."""
+        return (self.jax_cache_dir or self.home / "cache" / "jax").expanduser().resolve()
 
     @field_validator("checkpoints", mode="before")
     @classmethod

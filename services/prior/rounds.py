@@ -13,12 +13,14 @@ from __future__ import annotations
 import json
 import secrets
 import shutil
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from protos.tasks import FilterSpec
 from protos.trajectory import RobotTrajectory
 from services.common.artifacts import atomic_write_json
 from services.prior.guidance import GuidancePreset
@@ -61,8 +63,12 @@ def draw_round(
     r: int,
     n: int,
     num_frames: int,
+    filters: Sequence[FilterSpec] | None = None,
 ) -> RoundResult:
-    """Draw, sample, F_post and screen ``n`` instances of ``template`` (module doc)."""
+    """Draw, sample, F_post and screen ``n`` instances of ``template`` (module doc).
+
+    ``filters`` replace the template's post-optimisation filters (None: the template's).
+    """
     import time
 
     import torch
@@ -93,7 +99,7 @@ def draw_round(
         hand_state=np.stack([s.hand_state for s in samples]),
     )
     t2 = time.perf_counter()
-    clips = screen(trajs, samples)
+    clips = screen(trajs, samples, filters=filters)
     accepted: list[RobotTrajectory] = []
     rejections: dict[str, int] = {}
     for j, clip in enumerate(clips):

@@ -23,7 +23,7 @@ from services.common.redis_server import connect
 from services.prior.batches import BatchesService, work_dir
 from services.prior.config import PriorSettings
 
-__all__ = ["BatchHandler", "run_worker"]
+__all__ = ["BatchHandler", "enable_jax_cache", "run_worker"]
 
 logger = logging.getLogger(__name__)
 
@@ -69,7 +69,8 @@ class BatchHandler:
             if ctx.cancelled():
                 return {"batch": job.id, "cancelled": True, "rounds": r}
             n = min(request.round_size, request.budget - sampled)
-            result = draw_round(pipe, template, PRESETS[request.guidance], request.seed, r, n, T)
+            preset = PRESETS[request.guidance]
+            result = draw_round(pipe, template, preset, request.seed, r, n, T, request.filters)
             write_round(work, result)
             sampled, accepted, r = sampled + n, accepted + len(result.accepted), r + 1
             logger.info(
@@ -88,7 +89,7 @@ def run_worker(settings: PriorSettings, max_jobs: int | None = None) -> int:
         import torch
 
         torch.set_num_threads(settings.torch_threads)
-    _enable_jax_cache(settings.home)
+    enable_jax_cache(settings.compilation_cache)
     client = connect(settings.redis_url, settings.home)
     service = BatchesService(settings, client, ArtifactStore.from_settings(settings))
     worker = Worker(service.queue, BatchHandler(service), block_ms=settings.block_ms)
@@ -98,15 +99,13 @@ def run_worker(settings: PriorSettings, max_jobs: int | None = None) -> int:
     return run_until_signalled(worker)
 
 
-def _enable_jax_cache(home: Path) -> None:
-    """JAX's persistent compilation cache under ``<home>/cache/jax``.
+def enable_jax_cache(directory: Path) -> None:
+    """Point JAX's persistent compilation cache at ``directory`` (``PriorSettings.compilation_cache``).
 
-    F_post and the post-optimisation then compile once per machine, not once per worker process
-    (the same directory as retargeting's).
+    F_post and the post-optimisation then compile once per machine, not once per worker process.
     """
     import jax
 
-    directory = Path(home).expanduser().resolve() / "cache" / "jax"
     directory.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(directory))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
