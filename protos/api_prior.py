@@ -96,6 +96,8 @@ ReturnField = Literal["trajectory", "keypoints", "features"]
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Xyz = tuple[Finite, Finite, Finite]
+Frame = Annotated[int, Field(ge=0, lt=MAX_FRAMES)]
+"""A frame index of the longest clip (200 frames at 20 fps)."""
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
 
 
@@ -111,13 +113,14 @@ class ConstraintSpec(BaseModel):
 
     keypoint: KeypointName
     """Feature keypoint name, e.g. ``right_wrist``."""
-    frames: list[Annotated[int, Field(ge=0)]] | None = Field(
-        default=None, min_length=1, max_length=MAX_FRAMES
-    )
-    """Frame indices (20 fps); give either ``frames`` or ``frame_range``."""
-    frame_range: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]] | None = None
+    frames: list[Frame] | None = Field(default=None, min_length=1, max_length=MAX_FRAMES)
+    """Frame indices (20 fps); give either ``frames`` or ``frame_range``. They must also lie inside
+    the requested clip (checked against ``length_s``: 422 naming the constraint's ``frames``)."""
+    frame_range: tuple[Frame, Frame] | None = None
     """``[first, last]`` frames, both included."""
-    xyz: Xyz | list[Xyz] = Field(union_mode="left_to_right")
+    xyz: Xyz | Annotated[list[Xyz], Field(min_length=1, max_length=MAX_FRAMES)] = Field(
+        union_mode="left_to_right"
+    )
     """One position for every frame, or one per frame."""
     space: Literal["start"] = "start"
     """Frame of the positions: the clip's start frame (the only one supported)."""
