@@ -11,7 +11,7 @@ from __future__ import annotations
 import io
 import json
 import threading
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
@@ -30,6 +30,7 @@ from protos.api_prior import (
     BatchStatus,
     BatchTrajectory,
     CreateBatchRequest,
+    FilterResult,
     ModelList,
     SampleRequest,
     SampleResponse,
@@ -49,7 +50,7 @@ from services.prior.batches import BatchesService
 from services.prior.config import PriorSettings
 from services.prior.models import ModelRegistry
 from services.prior.serving import (
-    FilterResult,
+    BatchOutcome,
     Prepared,
     answer,
     answer_npz,
@@ -323,7 +324,7 @@ def create_app(settings: PriorSettings | None = None) -> FastAPI:
     registry = ModelRegistry(store, settings.checkpoints)
     clients: list[redis.Redis] = []
 
-    def run(items: list[Prepared]) -> Any:
+    def run(items: Sequence[Prepared]) -> list[BatchOutcome]:
         return run_batch(registry.pipeline(items[0].model), items)
 
     @asynccontextmanager

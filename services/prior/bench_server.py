@@ -192,12 +192,13 @@ def bench_prior_server(cfg: BenchConfig) -> dict[str, float]:
         ),
         flush=True,
     )
+    served_rate = total / served_s
     summary = {
-        "p50_ms": served["p50_ms"],
-        "p99_ms": served["p99_ms"],
-        "served_samples_per_s": served["samples_per_s"],
+        "p50_ms": float(np.percentile(lat, 50)),
+        "p99_ms": float(np.percentile(lat, 99)),
+        "served_samples_per_s": served_rate,
         "offline_samples_per_s": total / offline_s,
-        "ratio": served["samples_per_s"] / (total / offline_s),
+        "ratio": served_rate / (total / offline_s),
     }
     print(json.dumps(summary), flush=True)
     return summary
