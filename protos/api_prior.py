@@ -396,6 +396,9 @@ class BatchStatus(BaseModel):
     """accepted / sampled over the rounds stored (None before the first)."""
     rejections: dict[str, int]
     """Per filter: clips that failed it (a clip failing two filters counts in both)."""
+    measured: dict[str, dict[str, float]] = Field(default_factory=dict)
+    """Per filter: ``n``, ``min``, ``median``, ``max`` of the value it measured on the clips it judged
+    (why a filter rejects: compare with its threshold in ``GET /v1/tasks``)."""
     complete: bool
     """Finished with ``count`` accepted trajectories (False: budget ran out first, or not finished)."""
     progress: float

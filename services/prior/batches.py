@@ -15,6 +15,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import redis
 
 from protos.api_prior import BATCH_MANIFEST_SCHEMA, BatchCreated, BatchStatus, CreateBatchRequest
@@ -41,6 +42,19 @@ def batch_id(request: CreateBatchRequest, model: str) -> str:
 def work_dir(store: ArtifactStore, bid: str) -> Path:
     """Rounds of a running batch: ``<home>/batches/.work/<id>``."""
     return store.kind_dir(ArtifactKind.BATCHES) / ".work" / bid
+
+
+def _measured(rounds: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Per filter: min / median / max of what it measured over every judged clip."""
+    values: dict[str, list[float]] = {}
+    for r in rounds:
+        for name, vs in r.get("values", {}).items():
+            values.setdefault(name, []).extend(vs)
+    return {
+        name: {"n": len(vs), "min": min(vs), "median": float(np.median(vs)), "max": max(vs)}
+        for name, vs in values.items()
+        if vs
+    }
 
 
 def _totals(rounds: list[dict[str, Any]]) -> tuple[int, int, dict[str, int]]:
@@ -113,7 +127,7 @@ class BatchesService:
             c = manifest["counts"]
             request = CreateBatchRequest.model_validate(manifest["request"])
             rounds, sampled, accepted, rejections = c["rounds"], c["sampled"], c["stored"], c["rejections"]
-            model, status = manifest["model"], JobStatus.SUCCEEDED
+            model, status, measured = manifest["model"], JobStatus.SUCCEEDED, manifest.get("measured", {})
             accepted_all = c["accepted"]
         else:
             assert job is not None
@@ -121,6 +135,7 @@ class BatchesService:
             done = read_rounds(work_dir(self.store, bid))
             sampled, accepted_all, rejections = _totals(done)
             rounds, accepted, model = len(done), min(accepted_all, request.count), job.payload["model"]
+            measured = _measured(done)
             status = job.status if job.status != JobStatus.SUCCEEDED else JobStatus.RUNNING
         return BatchStatus(
             id=bid,
@@ -135,6 +150,7 @@ class BatchesService:
             rounds=rounds,
             acceptance_rate=accepted_all / sampled if sampled else None,
             rejections=rejections,
+            measured=measured,
             complete=manifest is not None and accepted >= request.count,
             progress=1.0 if manifest is not None else min(1.0, accepted / request.count),
             error=job.error if job is not None else None,
@@ -168,6 +184,7 @@ class BatchesService:
                 "stored": len(files),
                 "rejections": rejections,
             },
+            "measured": _measured(rounds),
             "complete": len(files) >= request.count,
             "trajectories": [f"trajectories/{i:06d}.npz" for i in range(len(files))],
         }

@@ -14,7 +14,7 @@ import json
 import secrets
 import shutil
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +43,8 @@ class RoundResult:
     rejections: dict[str, int]
     """Per filter: rejected clips that failed it."""
     timings: dict[str, float]
+    values: dict[str, list[float]] = field(default_factory=dict)
+    """Per filter: the value it measured on each clip it judged (for diagnosing rejections)."""
 
     def summary(self) -> dict[str, Any]:
         """JSON summary stored beside the trajectories."""
@@ -52,6 +54,7 @@ class RoundResult:
             "accepted": len(self.accepted),
             "rejections": self.rejections,
             "timings": self.timings,
+            "values": self.values,
         }
 
 
@@ -102,8 +105,12 @@ def draw_round(
     clips = screen(trajs, samples, filters=filters)
     accepted: list[RobotTrajectory] = []
     rejections: dict[str, int] = {}
+    values: dict[str, list[float]] = {}
     for j, clip in enumerate(clips):
         verdicts = clip.pre_verdicts + clip.verdicts
+        for v in verdicts:
+            if v.value is not None and np.isfinite(v.value):
+                values.setdefault(v.name, []).append(float(v.value))
         if clip.kept:
             meta = {
                 **dict(clip.trajectory.meta),
@@ -116,7 +123,7 @@ def draw_round(
         for name in failed:
             rejections[name] = rejections.get(name, 0) + 1
     timings = {"sample_s": t1 - t0, "f_post_s": t2 - t1, "screen_s": time.perf_counter() - t2}
-    return RoundResult(r, n, accepted, rejections, timings)
+    return RoundResult(r, n, accepted, rejections, timings, values)
 
 
 def _rounds_dir(work: Path) -> Path:

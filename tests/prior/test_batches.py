@@ -84,6 +84,7 @@ def test_batch_through_the_api_with_an_in_process_worker(client: TestClient) -> 
     assert s["status"] == "succeeded" and s["complete"], s
     assert s["accepted"] == 3 and s["sampled"] == 2 * s["rounds"] and s["sampled"] >= 4
     assert 0 < s["acceptance_rate"] <= 1 and set(s["rejections"]) <= {"target_error", "root_height"}
+    assert s["measured"]["target_error"]["n"] == s["sampled"]  # every clip was judged
 
     page = client.get(f"/v1/batches/{bid}/trajectories", params={"limit": 2}).json()
     assert (page["total"], page["next_offset"], len(page["items"])) == (3, 2, 2)
