@@ -28,6 +28,10 @@ _FOOT = (emb.FEATURE_KEYPOINT_NAMES.index("left_foot"), emb.FEATURE_KEYPOINT_NAM
 _SOLE_BELOW_FOOT_M = -emb.FOOT_SOLE_POINTS["heel"][2]
 
 
+_PROMPT_NAMES = ("pelvis_trajectory", "right_wrist_keyframe")
+"""Names of :func:`_prompts`' entries, in order (sample ``r`` uses prompt ``r % 2``)."""
+
+
 def _prompts(num_frames: int) -> list[tuple[str, list[Constraint]]]:
     frames = tuple(range(num_frames))
     walk = tuple((2.0 * f / num_frames, 0.1 * float(np.sin(f / 15.0)), 0.75) for f in frames)
@@ -66,9 +70,12 @@ def run_preset(
         errs.append(out.control_error_m.numpy())
         kps.append(out.keypoints.numpy())
     k = np.concatenate(kps)
+    e = np.concatenate(errs)
+    by_prompt = {name: float(e[j :: len(prompts)].mean()) for j, name in enumerate(_PROMPT_NAMES)}
     return {
         "s_per_sample": wall / num_samples,
-        "control_l2_m": float(np.concatenate(errs).mean()),
+        "control_l2_m": float(e.mean()),
+        "control_l2_by_prompt_m": by_prompt,
         "skate_ratio": _skating(k),
     }
 

@@ -15,7 +15,15 @@ from protos.embodiment import FEATURE_KEYPOINT_NAMES, NUM_FEATURE_KEYPOINTS
 from protos.errors import InvalidInput
 from protos.motion import decode_keypoints_torch
 
-__all__ = ["PRESETS", "Constraint", "GuidancePreset", "constraint_error", "constraint_loss", "dense_hints"]
+__all__ = [
+    "PRESETS",
+    "Constraint",
+    "GuidancePreset",
+    "constraint_error",
+    "constraint_loss",
+    "dense_hints",
+    "omnicontrol_step",
+]
 
 
 @dataclass(frozen=True)
@@ -93,7 +101,8 @@ class GuidancePreset:
     late_step: int = 10
     """Training-step threshold for ``late_inner_iters``."""
     step_scale: float = 20.0
-    """OmniControl's τ = (step_scale / 22) · σ²_t for ``mean``; for ``x0`` Adam's step on raw features."""
+    """OmniControl's τ = (step_scale / K) · σ²_t for ``mean`` (K: see :func:`omnicontrol_step`);
+    for ``x0`` Adam's step on raw features."""
     min_variance: float = 0.01
     """Floor of σ²_t in OmniControl's step size."""
     final_iters: int = 0
@@ -104,6 +113,22 @@ class GuidancePreset:
     def to_dict(self) -> dict:
         """JSON-ready view."""
         return asdict(self)
+
+
+def omnicontrol_step(mask: torch.Tensor, variance: float, preset: GuidancePreset) -> torch.Tensor:
+    """OmniControl's per-sample guidance step τ = (20 / K) · max(σ²_t, floor), shape (B, 1, 1).
+
+    K is the number of constrained frames of the sample's most constrained keypoint (OmniControl's
+    ``calc_grad_scale``: a single keyframe gets 20·σ², a dense 200-frame trajectory 0.1·σ²), so the
+    total pull of the summed-L2 loss does not grow with the number of constrained frames.
+
+    Args:
+        mask: (B, N, 22) bool constraint mask.
+        variance: σ²_t, the posterior variance of the current step.
+        preset: Supplies ``step_scale`` (20) and ``min_variance`` (0.01).
+    """
+    k = mask.sum(dim=1).amax(dim=-1).clamp(min=1).to(torch.float32)
+    return (preset.step_scale / k * max(variance, preset.min_variance)).view(-1, 1, 1)
 
 
 PRESETS: dict[str, GuidancePreset] = {

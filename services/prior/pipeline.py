@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import torch
 
 from protos.motion import decode_keypoints_torch
-from services.prior.guidance import GuidancePreset, constraint_error, constraint_loss
+from services.prior.guidance import GuidancePreset, constraint_error, constraint_loss, omnicontrol_step
 from services.prior.model import ControlledMotionModel
 from services.prior.schedule import CosineSchedule
 
@@ -80,7 +80,7 @@ class PriorPipeline:
         cond, uncond = out[:B], out[B:]
         return uncond + cfg_scale * (cond - uncond)
 
-    def _guide_mean(self, x: torch.Tensor, hint, hmask, iters: int, step: float) -> torch.Tensor:  # type: ignore[no-untyped-def]
+    def _guide_mean(self, x: torch.Tensor, hint, hmask, iters: int, step: torch.Tensor) -> torch.Tensor:  # type: ignore[no-untyped-def]
         """OmniControl: gradient steps on the normalised posterior mean, loss Σ‖p − c‖₂."""
         for _ in range(iters):
             with torch.enable_grad():
@@ -159,7 +159,7 @@ class PriorPipeline:
                 mean = sched.posterior_mean_coef1[i].float() * x0 + sched.posterior_mean_coef2[i].float() * x
                 var = float(sched.posterior_variance[i])
                 if guided and preset.target == "mean":
-                    scale = preset.step_scale / hint.shape[2] * max(var, preset.min_variance)  # type: ignore[union-attr]
+                    scale = omnicontrol_step(hint_mask, var, preset)  # type: ignore[arg-type]
                     mean = self._guide_mean(mean, hint, hint_mask, iters, scale)
                 noise = torch.randn(x.shape, generator=generator) if i > 0 else torch.zeros_like(x)
                 x = mean + (var**0.5) * noise

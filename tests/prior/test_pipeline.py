@@ -81,3 +81,34 @@ def test_f_post_turns_real_features_into_a_trajectory(feature_clips) -> None:
     for t in trajs:
         assert ((t.joint_pos >= g.pos_lower - 1e-9) & (t.joint_pos <= g.pos_upper + 1e-9)).all()
     assert err.mean() < 0.03, err.mean()
+
+
+def test_omnicontrol_step_follows_calc_grad_scale() -> None:
+    """τ = (20 / K)·max(σ², 0.01), K = constrained frames of the most constrained keypoint."""
+    from services.prior.guidance import omnicontrol_step
+
+    mask = torch.zeros(3, 200, 22, dtype=torch.bool)
+    mask[0, 100, 5] = True  # one keyframe
+    mask[1, :, 0] = True  # a dense trajectory
+    mask[1, 10, 7] = True  # plus a keyframe on another keypoint: K is still 200
+    tau = omnicontrol_step(mask, 0.5, PRESETS["omnicontrol"]).flatten()
+    assert tau.tolist() == pytest.approx([20 * 0.5, 0.1 * 0.5, 20 * 0.5])  # empty mask: K clamped to 1
+    assert omnicontrol_step(mask, 1e-4, PRESETS["omnicontrol"]).flatten()[0] == pytest.approx(20 * 0.01)
+
+
+def test_bench_prior_prints_the_summary_line(tiny_checkpoint: Path, capsys: pytest.CaptureFixture) -> None:
+    """``dreamctl bench prior`` runs both presets on the same prompts and ends with the issue's keys."""
+    import json
+
+    from services.prior.bench import bench_prior
+
+    omni = replace(PRESETS["omnicontrol"], steps=4, late_inner_iters=4)
+    fast = replace(PRESETS["fast"], steps=4, final_iters=20)
+    summary = bench_prior(tiny_checkpoint, num_samples=2, length_s=2.0, batch=2, omnicontrol=omni, fast=fast)
+    lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
+    assert [x.get("method") for x in lines[:2]] == ["omnicontrol", "fast"]
+    assert set(lines[0]["control_l2_by_prompt_m"]) == {"pelvis_trajectory", "right_wrist_keyframe"}
+    assert lines[-1] == summary
+    keys = {"omnicontrol_s_per_sample", "fast_s_per_sample", "speedup", "omnicontrol_control_l2_m"}
+    assert keys | {"fast_control_l2_m", "l2_ratio"} <= set(summary)
+    assert summary["speedup"] > 0 and all(v == v for v in summary.values())  # no NaN
