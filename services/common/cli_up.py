@@ -1,0 +1,175 @@
+"""``dreamctl up``: every service of the system on one machine, supervised (``services.common.supervisor``).
+
+Processes (each a ``dreamctl`` subcommand, so the same commands compose.yaml runs):
+
+====================  =============================================  =======================
+name                  command                                        when
+====================  =============================================  =======================
+retarget-api          ``serve retarget``                             always
+retarget-worker-<i>   ``retarget worker``                            ``--retarget-workers``
+prior-api             ``serve prior --checkpoint C``                 a prior checkpoint exists
+prior-worker-<i>      ``prior worker``                               with prior-api
+trainer-api           ``serve trainer``                              always
+trainer-worker-<i>    ``trainer worker``                             ``--trainer-workers``
+gateway               ``gateway run --listen tcp/127.0.0.1:Z``       always
+sim-robot             ``sim-robot --connect tcp/127.0.0.1:Z``        unless ``--no-sim``
+====================  =============================================  =======================
+
+All share ``DREAMCTL_HOME``, hence one embedded Redis (started here first) and one artifact store;
+the gateway and the simulated robot meet over Zenoh on loopback (multicast scouting off).
+A service whose command this build does not have is listed as skipped, with the reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+from pathlib import Path
+from types import FrameType
+
+from protos.errors import InvalidInput
+
+__all__ = ["plan", "register"]
+
+PORTS = {"retarget-api": 8101, "prior-api": 8102, "trainer-api": 8103, "gateway": 8040}
+"""Default HTTP ports (``--base-port`` shifts them all)."""
+
+ZENOH_PORT = 7448
+"""Default loopback Zenoh port between gateway and sim robot."""
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``dreamctl up``."""
+    p = sub.add_parser("up", help="start every service on this machine, supervised (Ctrl-C stops all)")
+    p.add_argument("--home", type=Path, help="DREAMCTL_HOME for every service (default: the setting)")
+    p.add_argument("--host", default="127.0.0.1", help="bind address of the HTTP APIs")
+    p.add_argument("--base-port", type=int, help="ports from here on (default 8101/8102/8103/8040)")
+    p.add_argument("--retarget-workers", type=int, default=2, help="retarget worker processes (default 2)")
+    p.add_argument("--prior-workers", type=int, default=1, help="prior worker processes (default 1)")
+    p.add_argument("--trainer-workers", type=int, default=1, help="trainer worker processes (default 1)")
+    p.add_argument("--prior-checkpoint", help="prior checkpoint (default <home>/checkpoints/demo-prior)")
+    p.add_argument("--zenoh-port", type=int, default=ZENOH_PORT, help="loopback Zenoh port (default 7448)")
+    p.add_argument("--no-sim", action="store_true", help="do not start the MuJoCo sim robot")
+    p.add_argument("--sim-task", default="none", help="scene of the sim robot (default none)")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and exit")
+    p.set_defaults(func=_up)
+
+
+def _counts(args: argparse.Namespace) -> None:
+    for name in ("retarget_workers", "prior_workers", "trainer_workers"):
+        v = getattr(args, name)
+        if not 0 <= v <= 32:
+            raise InvalidInput(f"--{name.replace('_', '-')}", f"must be in 0..32, got {v}")
+    if args.base_port is not None and not 1024 <= args.base_port <= 65000:
+        raise InvalidInput("--base-port", f"must be in 1024..65000, got {args.base_port}")
+    if not 1024 <= args.zenoh_port <= 65535:
+        raise InvalidInput("--zenoh-port", f"must be in 1024..65535, got {args.zenoh_port}")
+
+
+def _has_command(parser: argparse.ArgumentParser, path: tuple[str, ...]) -> bool:
+    node: argparse.ArgumentParser | None = parser
+    for word in path:
+        subs = [a for a in node._actions if isinstance(a, argparse._SubParsersAction)] if node else []
+        node = next((s.choices[word] for s in subs if word in s.choices), None)
+        if node is None:
+            return False
+    return True
+
+
+def plan(args: argparse.Namespace, home: Path) -> tuple[list, list[tuple[str, str]]]:
+    """The processes to run and the skipped ones with reasons: ``(specs, [(name, reason)])``."""
+    from services.cli import build_parser
+    from services.common.supervisor import ServiceSpec
+
+    _counts(args)
+    parser = build_parser()
+    ports = dict(PORTS)
+    if args.base_port is not None:
+        ports = {k: args.base_port + i for i, k in enumerate(PORTS)}
+    host = args.host
+    url_host = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+    specs: list[ServiceSpec] = []
+    skipped: list[tuple[str, str]] = []
+
+    def api(name: str, command: tuple[str, ...], extra: tuple[str, ...] = ()) -> bool:
+        if not _has_command(parser, command):
+            skipped.append((name, f"this build has no `dreamctl {' '.join(command)}`"))
+            return False
+        port = ports[name]
+        argv = (*command, "--host", host, "--port", str(port), *extra)
+        specs.append(ServiceSpec(name, argv, url=f"http://{url_host}:{port}"))
+        return True
+
+    def workers(prefix: str, command: tuple[str, ...], count: int) -> None:
+        if count and not _has_command(parser, command):
+            skipped.append((prefix, f"this build has no `dreamctl {' '.join(command)}`"))
+            return
+        specs.extend(ServiceSpec(f"{prefix}-{i + 1}", command) for i in range(count))
+
+    if api("retarget-api", ("serve", "retarget")):
+        workers("retarget-worker", ("retarget", "worker"), args.retarget_workers)
+
+    checkpoint = args.prior_checkpoint or str(home / "checkpoints" / "demo-prior")
+    if args.prior_checkpoint is None and not Path(checkpoint).exists():
+        why = f"no checkpoint at {checkpoint} (train one: dreamctl prior train, or pass --prior-checkpoint)"
+        skipped.append(("prior-api", why))
+    elif api("prior-api", ("serve", "prior"), ("--checkpoint", checkpoint)):
+        workers("prior-worker", ("prior", "worker"), args.prior_workers)
+
+    if api("trainer-api", ("serve", "trainer")):
+        workers("trainer-worker", ("trainer", "worker"), args.trainer_workers)
+
+    zenoh = f"tcp/127.0.0.1:{args.zenoh_port}"
+    gw_port = ports["gateway"]
+    specs.append(
+        ServiceSpec(
+            "gateway",
+            ("gateway", "run", "--listen", zenoh, "--host", host, "--port", str(gw_port)),
+            url=f"http://{url_host}:{gw_port}",
+        )
+    )
+    if not args.no_sim:
+        specs.append(ServiceSpec("sim-robot", ("sim-robot", "--connect", zenoh, "--task", args.sim_task)))
+    return specs, skipped
+
+
+def _up(args: argparse.Namespace) -> int:
+    from services.common.redis_server import ensure_embedded
+    from services.common.settings import CommonSettings, load_settings
+    from services.common.supervisor import Supervisor
+
+    settings = load_settings()
+    if args.home is not None:
+        settings = CommonSettings(home=args.home)
+    home = settings.home
+    env = {**os.environ, "DREAMCTL_HOME": str(home)}
+    specs, skipped = plan(args, home)
+    for name, reason in skipped:
+        print(f"skipped   {name}: {reason}", flush=True)
+    if args.dry_run:
+        for s in specs:
+            print(f"{s.name:18s} dreamctl {' '.join(s.argv)}" + (f"   {s.url}" if s.url else ""))
+        return 0
+    if not settings.redis_url:
+        print(f"redis     {ensure_embedded(home)}", flush=True)
+    log_dir = home / "logs" / "up"
+    sup = Supervisor(specs, log_dir, env=env)
+
+    def _stop(signum: int, frame: FrameType | None) -> None:
+        sup.request_stop()
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    sup.start()
+    late = sup.wait_healthy()
+    for s in specs:
+        state = "NOT HEALTHY" if s.name in late else "up"
+        print(f"{s.name:18s} {state:11s} {s.url or ''}", flush=True)
+    print(f"logs in {log_dir}; Ctrl-C stops everything", flush=True)
+    sup.run_forever()
+    print("stopping…", file=sys.stderr, flush=True)
+    codes = sup.stop()
+    print(f"stopped {len(codes)} processes", flush=True)
+    return 0

@@ -1,0 +1,133 @@
+"""``dreamctl up``: real service processes, supervised; a killed one comes back; Ctrl-C stops all."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from services.common.redis_server import stop_embedded
+
+_STARTED = re.compile(r"started (\S+) \(pid (\d+)\)")
+
+
+def _free_port_block(n: int) -> int:
+    """A base port with ``n`` consecutive free ports above it (best effort)."""
+    for _ in range(50):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + n >= 65000:
+            continue
+        ok = True
+        for p in range(base, base + n):
+            with socket.socket() as s:
+                try:
+                    s.bind(("127.0.0.1", p))
+                except OSError:
+                    ok = False
+                    break
+        if ok:
+            return base
+    raise RuntimeError("no free port block")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _cli(*args: str, home: Path) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "DREAMCTL_HOME": str(home)}
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, env=env, timeout=120
+    )
+
+
+def test_dry_run_lists_the_plan_and_bad_counts_are_refused(tmp_path: Path) -> None:
+    out = _cli("up", "--dry-run", "--retarget-workers", "3", "--base-port", "9100", home=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert "retarget-worker-3" in out.stdout and "http://127.0.0.1:9100" in out.stdout
+    assert "skipped   prior-api: no checkpoint" in out.stdout
+    bad = _cli("up", "--dry-run", "--retarget-workers", "99", home=tmp_path)
+    assert bad.returncode == 2 and "--retarget-workers" in bad.stderr and "0..32" in bad.stderr
+    bad = _cli("up", "--dry-run", "--base-port", "80", home=tmp_path)
+    assert bad.returncode == 2 and "--base-port" in bad.stderr
+
+
+@pytest.mark.slow
+def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: Path) -> None:
+    home = tmp_path / "home"
+    base = _free_port_block(4)
+    env = {**os.environ, "DREAMCTL_HOME": str(home), "PYTHONUNBUFFERED": "1"}
+    args = ["up", "--retarget-workers", "1", "--no-sim", "--base-port", str(base)]
+    args += ["--zenoh-port", str(_free_port_block(1))]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+    pids: dict[str, int] = {}
+    lines: list[str] = []
+    try:
+        deadline = time.monotonic() + 180
+        assert proc.stdout is not None
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if m := _STARTED.search(line):
+                pids[m.group(1)] = int(m.group(2))
+            if "Ctrl-C stops everything" in line:
+                break
+        text = "".join(lines)
+        assert "retarget-api       up" in text and "gateway            up" in text, text
+        assert set(pids) == {"retarget-api", "retarget-worker-1", "gateway"}, text
+
+        os.kill(pids["retarget-worker-1"], signal.SIGKILL)
+        os.kill(pids["retarget-api"], signal.SIGKILL)
+        restarted: dict[str, int] = {}
+        while len(restarted) < 2 and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if (m := _STARTED.search(line)) and m.group(1) in ("retarget-worker-1", "retarget-api"):
+                restarted[m.group(1)] = int(m.group(2))
+        assert "retarget-worker-1 exited with code -9" in "".join(lines)
+        assert set(restarted) == {"retarget-worker-1", "retarget-api"}
+        assert restarted["retarget-api"] != pids["retarget-api"]
+        for _ in range(300):  # the restarted API answers again
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{base}/healthz", timeout=1) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                time.sleep(0.2)
+        else:
+            pytest.fail("restarted retarget-api never became healthy")
+
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=60) == 0
+        children = [*restarted.values(), pids["gateway"]]
+        for _ in range(50):
+            if not any(_alive(p) for p in children):
+                break
+            time.sleep(0.1)
+        assert not any(_alive(p) for p in children)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        stop_embedded(home)
