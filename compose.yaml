@@ -1,5 +1,13 @@
-# The dreamctl system. Infrastructure first; services are added as they land (see the issues).
+# The dreamctl system: `docker compose --env-file deploy/.env up` (copy deploy/env.example first).
+# Every service runs a `dreamctl` subcommand from the same image; tests/test_compose.py checks that
+# each command exists and each environment variable is read by a settings class.
 name: dreamctl
+
+x-dreamctl: &dreamctl
+  build: { context: ., dockerfile: deploy/Dockerfile.cpu }
+  env_file: [deploy/.env]   # DREAMCTL_API_TOKEN: mutating routes need it; only /healthz is open
+  volumes: [artifacts:/data]
+  restart: unless-stopped
 
 services:
   redis:
@@ -19,11 +27,25 @@ services:
       - "./deploy/zenoh-users.txt:/etc/zenoh/users.txt:ro"
     ports: ["7447:7447"]
 
+  retarget-api:
+    <<: *dreamctl
+    command: ["serve", "retarget", "--host", "0.0.0.0", "--port", "8101"]
+    ports: ["8101:8101"]
+    depends_on: [redis]
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8101/healthz')"]
+      interval: 10s
+      retries: 5
+
+  retarget-worker:
+    <<: *dreamctl
+    command: ["retarget", "worker"]
+    depends_on: [redis]
+    deploy: { replicas: 2 }
+
   gateway:
-    build: { context: ., dockerfile: deploy/Dockerfile.cpu }
+    <<: *dreamctl
     command: ["serve", "gateway", "--host", "0.0.0.0", "--port", "8040"]
-    env_file: [deploy/.env]   # DREAMCTL_API_TOKEN is required here: mutating routes need it
-    volumes: [artifacts:/data]
     ports: ["8040:8040"]
     depends_on: [zenoh]
     healthcheck:

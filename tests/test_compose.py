@@ -1,0 +1,97 @@
+"""compose.yaml and deploy/: structure, every command exists in the CLI, every env var is read."""
+
+from __future__ import annotations
+
+import importlib
+import re
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+from pydantic_settings import BaseSettings
+
+from services.cli import build_parser
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE = yaml.safe_load((ROOT / "compose.yaml").read_text())
+SERVICES: dict[str, dict[str, Any]] = COMPOSE["services"]
+DREAMCTL = {n: s for n, s in SERVICES.items() if "build" in s}
+"""Services built from this repository's Dockerfiles: each runs a ``dreamctl`` command."""
+SERVICE_KEYS = {
+    "build", "image", "command", "env_file", "environment", "volumes", "ports", "depends_on",
+    "healthcheck", "deploy", "restart",
+}  # fmt: skip
+
+
+def _settings_env_names() -> set[str]:
+    """Every environment variable some settings class of the code base reads."""
+    for path in ROOT.glob("services/**/*.py"):
+        if path.stem in ("settings", "config", "service_config"):
+            importlib.import_module(".".join(path.relative_to(ROOT).with_suffix("").parts))
+    names: set[str] = set()
+    todo = list(BaseSettings.__subclasses__())
+    while todo:
+        cls = todo.pop()
+        todo.extend(cls.__subclasses__())
+        if not cls.__module__.startswith("services."):
+            continue
+        prefix = str(cls.model_config.get("env_prefix", ""))
+        for name, info in cls.model_fields.items():
+            alias = info.validation_alias
+            choices = getattr(alias, "choices", None)
+            if choices:
+                names.update(str(c) for c in choices)
+            else:
+                names.add((prefix + name).upper())
+    return names
+
+
+def test_top_level_and_service_keys_are_the_compose_spec_subset_we_use() -> None:
+    extensions = {k for k in COMPOSE if k.startswith("x-")}
+    assert set(COMPOSE) <= {"name", "services", "volumes", "networks"} | extensions
+    for name, svc in SERVICES.items():
+        assert set(svc) <= SERVICE_KEYS, f"{name}: unexpected keys {set(svc) - SERVICE_KEYS}"
+        assert ("image" in svc) != ("build" in svc), f"{name}: exactly one of image/build"
+        for dep in svc.get("depends_on", []):
+            assert dep in SERVICES, f"{name} depends on unknown service {dep}"
+        for vol in svc.get("volumes", []):
+            src = vol.split(":")[0]
+            if not src.startswith((".", "/")):
+                assert src in COMPOSE.get("volumes", {}), f"{name}: undeclared volume {src}"
+            elif src.startswith("./") and not src.endswith("users.txt"):  # users.txt is made from the example
+                assert (ROOT / src).exists(), f"{name}: missing {src}"
+
+
+def test_redis_persists_with_aof() -> None:
+    cmd = SERVICES["redis"]["command"]
+    assert "--appendonly" in cmd and cmd[cmd.index("--appendonly") + 1] == "yes"
+
+
+@pytest.mark.parametrize("name", sorted(DREAMCTL))
+def test_every_dreamctl_command_exists_and_parses(name: str) -> None:
+    svc = DREAMCTL[name]
+    assert (ROOT / svc["build"]["dockerfile"]).exists()
+    args = build_parser().parse_args(svc["command"])  # SystemExit (a failure) if it does not parse
+    assert callable(args.func)
+    assert "deploy/.env" in svc["env_file"], f"{name} must read the token from the env file"
+
+
+@pytest.mark.parametrize("name", sorted(n for n, s in DREAMCTL.items() if s.get("ports")))
+def test_http_services_have_a_healthz_healthcheck_on_their_port(name: str) -> None:
+    svc = DREAMCTL[name]
+    port = svc["ports"][0].split(":")[-1]
+    assert port in svc["command"], f"{name}: published port {port} is not the one it serves"
+    test = " ".join(svc["healthcheck"]["test"])
+    assert f"127.0.0.1:{port}/healthz" in test
+
+
+def test_every_environment_variable_is_read_by_a_settings_class() -> None:
+    known = _settings_env_names()
+    env_lines = (ROOT / "deploy" / "env.example").read_text().splitlines()
+    used = {m.group(1) for line in env_lines if (m := re.match(r"^([A-Z_][A-Z0-9_]*)=", line))}
+    for svc in SERVICES.values():
+        env = svc.get("environment", {})
+        used.update(env if isinstance(env, dict) else (e.split("=")[0] for e in env))
+    assert "DREAMCTL_API_TOKEN" in used
+    assert used - known == set(), f"not read by any settings class: {sorted(used - known)}"
