@@ -3,8 +3,9 @@
 Prompts: half the samples hold the pelvis on a trajectory for the whole clip (a 2 m walk forward
 with a slow sway), half put the right wrist at one keyframe (frame 100, in front of the chest),
 each with fixed seeds. Reported per preset: seconds per sample (wall clock, both presets in the
-same process on the same machine), Control L2 (mean distance on constrained entries, m) and the
-foot-skating ratio of the decoded feet. The last line printed is one JSON object (issue 4).
+same process on the same machine, taking turns batch by batch), Control L2 (mean distance on
+constrained entries, m, also per prompt) and the foot-skating ratio of the decoded feet.
+The last line printed is one JSON object (issue 4).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from protos.motion import FEATURE_FPS
 from services.prior.guidance import PRESETS, Constraint, GuidancePreset, dense_hints
 from services.prior.pipeline import PriorPipeline, load_pipeline
 
-__all__ = ["bench_prior", "run_preset"]
+__all__ = ["bench_prior", "run_presets"]
 
 _FOOT = (emb.FEATURE_KEYPOINT_NAMES.index("left_foot"), emb.FEATURE_KEYPOINT_NAMES.index("right_foot"))
 _SOLE_BELOW_FOOT_M = -emb.FOOT_SOLE_POINTS["heel"][2]
@@ -48,36 +49,61 @@ def _skating(keypoints: np.ndarray) -> float:
     return float(np.mean([foot_skating_ratio(f, FEATURE_FPS) for f in feet]))
 
 
-def run_preset(
-    pipe: PriorPipeline, preset: GuidancePreset, num_samples: int, num_frames: int, batch: int, seed: int = 0
-) -> dict[str, float]:
-    """Sample ``num_samples`` clips (half per prompt) and measure them."""
+_Batch = tuple[list[str], torch.Tensor, torch.Tensor]
+
+
+def _batches(num_samples: int, num_frames: int, batch: int) -> list[_Batch]:
+    """The prompt batches, ``num_samples`` rows (half per prompt), in ``batch``-sized groups."""
     prompts = _prompts(num_frames)
-    errs, kps, wall = [], [], 0.0
+    out = []
     for i in range(0, num_samples, batch):
-        rows = list(range(i, min(num_samples, i + batch)))
         hints, masks, texts = [], [], []
-        for r in rows:
+        for r in range(i, min(num_samples, i + batch)):
             text, cons = prompts[r % len(prompts)]
             h, m = dense_hints(cons, num_frames)
             hints.append(h)
             masks.append(m)
             texts.append(text)
-        gen = torch.Generator().manual_seed(seed + i)
-        t0 = time.perf_counter()
-        out = pipe.sample(texts, num_frames, preset, torch.stack(hints), torch.stack(masks), gen)
-        wall += time.perf_counter() - t0
-        errs.append(out.control_error_m.numpy())
-        kps.append(out.keypoints.numpy())
-    k = np.concatenate(kps)
+        out.append((texts, torch.stack(hints), torch.stack(masks)))
+    return out
+
+
+def _measure(wall: float, num_samples: int, errs: list[np.ndarray], kps: list[np.ndarray]) -> dict:
     e = np.concatenate(errs)
-    by_prompt = {name: float(e[j :: len(prompts)].mean()) for j, name in enumerate(_PROMPT_NAMES)}
+    by_prompt = {name: float(e[j :: len(_PROMPT_NAMES)].mean()) for j, name in enumerate(_PROMPT_NAMES)}
     return {
         "s_per_sample": wall / num_samples,
         "control_l2_m": float(e.mean()),
         "control_l2_by_prompt_m": by_prompt,
-        "skate_ratio": _skating(k),
+        "skate_ratio": _skating(np.concatenate(kps)),
     }
+
+
+def run_presets(
+    pipe: PriorPipeline,
+    presets: dict[str, GuidancePreset],
+    num_samples: int,
+    num_frames: int,
+    batch: int,
+    seed: int = 0,
+) -> dict[str, dict]:
+    """Sample ``num_samples`` clips with every preset and measure them.
+
+    The presets take turns batch by batch (same prompts, same seed per batch), so a change in the
+    machine's load during the run affects them alike.
+    """
+    wall = dict.fromkeys(presets, 0.0)
+    errs: dict[str, list[np.ndarray]] = {n: [] for n in presets}
+    kps: dict[str, list[np.ndarray]] = {n: [] for n in presets}
+    for k, (texts, hint, mask) in enumerate(_batches(num_samples, num_frames, batch)):
+        for name, preset in presets.items():
+            gen = torch.Generator().manual_seed(seed + k * batch)
+            t0 = time.perf_counter()
+            out = pipe.sample(texts, num_frames, preset, hint, mask, gen)
+            wall[name] += time.perf_counter() - t0
+            errs[name].append(out.control_error_m.numpy())
+            kps[name].append(out.keypoints.numpy())
+    return {n: _measure(wall[n], num_samples, errs[n], kps[n]) for n in presets}
 
 
 def bench_prior(
@@ -94,19 +120,11 @@ def bench_prior(
         torch.set_num_threads(threads)
     pipe = load_pipeline(checkpoint)
     n = round(length_s * FEATURE_FPS)
-    results = {}
-    for name, preset in (
-        ("omnicontrol", omnicontrol or PRESETS["omnicontrol"]),
-        ("fast", fast or PRESETS["fast"]),
-    ):
-        res = run_preset(pipe, preset, num_samples, n, batch)
-        results[name] = res
-        print(
-            json.dumps(
-                {"method": name, "preset": preset.to_dict(), "num_samples": num_samples, "frames": n, **res}
-            ),
-            flush=True,
-        )
+    presets = {"omnicontrol": omnicontrol or PRESETS["omnicontrol"], "fast": fast or PRESETS["fast"]}
+    results = run_presets(pipe, presets, num_samples, n, batch)
+    for name, preset in presets.items():
+        line = {"method": name, "preset": preset.to_dict(), "num_samples": num_samples, "frames": n}
+        print(json.dumps(line | results[name]), flush=True)
     summary = {
         "omnicontrol_s_per_sample": results["omnicontrol"]["s_per_sample"],
         "fast_s_per_sample": results["fast"]["s_per_sample"],
