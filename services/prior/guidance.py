@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from protos.embodiment import FEATURE_KEYPOINT_NAMES, NUM_FEATURE_KEYPOINTS
+from protos.embodiment import FEATURE_KEYPOINT_NAMES, NUM_FEATURE_KEYPOINTS, SMPL_PARENTS
 from protos.errors import InvalidInput
 from protos.motion import decode_keypoints_torch
 
@@ -19,6 +19,8 @@ __all__ = [
     "PRESETS",
     "Constraint",
     "GuidancePreset",
+    "bone_lengths",
+    "bone_loss",
     "constraint_error",
     "constraint_loss",
     "dense_hints",
@@ -109,10 +111,34 @@ class GuidancePreset:
     """Extra gradient iterations on the final x0 (``x0`` preset), stopping early at ``tolerance_m``."""
     tolerance_m: float = 0.01
     """Early stop: every constrained entry within this distance."""
+    bone_weight: float = 0.0
+    """``x0`` guidance only: weight of keeping every parent–child keypoint distance at its value
+    before the edit (:func:`bone_loss`), so a dragged wrist pulls its elbow and shoulder along
+    instead of stretching the forearm; 0 leaves it out (OmniControl has no such term)."""
 
     def to_dict(self) -> dict:
         """JSON-ready view."""
         return asdict(self)
+
+
+_PAIRS = tuple((p, k) for k, p in enumerate(SMPL_PARENTS) if p >= 0)
+_PARENT = torch.tensor([p for p, _ in _PAIRS])
+_CHILD = torch.tensor([k for _, k in _PAIRS])
+
+
+def bone_lengths(keypoints: torch.Tensor) -> torch.Tensor:
+    """Parent–child keypoint distances (..., 21) of (..., 22, 3) keypoints (``SMPL_PARENTS`` tree)."""
+    return torch.linalg.vector_norm(keypoints[..., _CHILD, :] - keypoints[..., _PARENT, :], dim=-1)
+
+
+def bone_loss(keypoints: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """Σ over frames and bones of (length − reference length)², per sample (B,).
+
+    Args:
+        keypoints: (B, N, 22, 3) decoded keypoints being edited.
+        reference: (B, N, 21) bone lengths to keep (those before the edit).
+    """
+    return ((bone_lengths(keypoints) - reference) ** 2).flatten(1).sum(dim=1)
 
 
 def omnicontrol_step(mask: torch.Tensor, variance: float, preset: GuidancePreset) -> torch.Tensor:
@@ -144,8 +170,9 @@ PRESETS: dict[str, GuidancePreset] = {
         late_inner_iters=3,
         step_scale=0.01,
         final_iters=200,
+        bone_weight=1.0,
     ),
 }
 """``omnicontrol``: the published algorithm (1000 DDPM steps, 10 inner iterations, 500 for t < 10).
 ``fast`` (default): 20 DDIM steps, guidance on the x0 prediction each step, then a refinement of the
-final x0 that stops as soon as every constraint is within 1 cm."""
+final x0 that stops as soon as every constraint is within 1 cm; both edits keep the bone lengths."""

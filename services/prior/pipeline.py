@@ -15,7 +15,14 @@ from dataclasses import dataclass, field
 import torch
 
 from protos.motion import decode_keypoints_torch
-from services.prior.guidance import GuidancePreset, constraint_error, constraint_loss, omnicontrol_step
+from services.prior.guidance import (
+    GuidancePreset,
+    bone_lengths,
+    bone_loss,
+    constraint_error,
+    constraint_loss,
+    omnicontrol_step,
+)
 from services.prior.model import ControlledMotionModel
 from services.prior.schedule import CosineSchedule
 
@@ -91,15 +98,25 @@ class PriorPipeline:
         return x.detach()
 
     def _guide_x0(
-        self, x: torch.Tensor, hint, hmask, iters: int, lr: float, tol: float = 0.0
-    ) -> torch.Tensor:  # type: ignore[no-untyped-def]
+        self,
+        x: torch.Tensor,
+        hint: torch.Tensor,
+        hmask: torch.Tensor,
+        iters: int,
+        lr: float,
+        tol: float = 0.0,
+        bone_weight: float = 0.0,
+    ) -> torch.Tensor:
         """Adam on the *raw* features of an x0 estimate towards the constraints (squared L2).
 
         Raw units make the step size a distance (m per step) whatever the feature statistics,
         and Adam's per-dim scaling copes with the root dims' leverage (a root velocity moves
-        every later frame). Stops early once every constrained entry is within ``tol``.
+        every later frame). With ``bone_weight`` > 0 the bone lengths of the estimate are held
+        (``guidance.bone_loss``), so the skeleton follows a dragged keypoint. Stops early once
+        every constrained entry is within ``tol``.
         """
         raw = self.denormalize(x).detach()
+        bones0 = bone_lengths(decode_keypoints_torch(raw)).detach() if bone_weight > 0 else None
         m = torch.zeros_like(raw)
         v = torch.zeros_like(raw)
         w = hmask.to(raw.dtype)
@@ -108,7 +125,10 @@ class PriorPipeline:
                 rg = raw.requires_grad_(True)
                 kp = decode_keypoints_torch(rg)
                 d2 = ((kp - hint) ** 2).sum(-1) * w
-                (grad,) = torch.autograd.grad(d2.sum(), rg)
+                loss = d2.sum()
+                if bones0 is not None:
+                    loss = loss + bone_weight * bone_loss(kp, bones0).sum()
+                (grad,) = torch.autograd.grad(loss, rg)
             if tol > 0 and i % 10 == 0 and float(d2.max()) < tol * tol:
                 break
             m = 0.9 * m + 0.1 * grad
@@ -154,7 +174,9 @@ class PriorPipeline:
             x0 = self._predict_x0(x, t, emb, fmask, hint, hint_mask, preset.cfg_scale)
             iters = preset.late_inner_iters if t < preset.late_step else preset.inner_iters
             if guided and preset.target == "x0":
-                x0 = self._guide_x0(x0, hint, hint_mask, iters, preset.step_scale)
+                x0 = self._guide_x0(
+                    x0, hint, hint_mask, iters, preset.step_scale, bone_weight=preset.bone_weight
+                )
             if preset.sampler == "ddpm":
                 mean = sched.posterior_mean_coef1[i].float() * x0 + sched.posterior_mean_coef2[i].float() * x
                 var = float(sched.posterior_variance[i])
@@ -169,7 +191,15 @@ class PriorPipeline:
                 eps = (x - a**0.5 * x0) / (1 - a) ** 0.5
                 x = a_prev**0.5 * x0 + (1 - a_prev) ** 0.5 * eps if i > 0 else x0
         if guided and preset.final_iters:
-            x = self._guide_x0(x, hint, hint_mask, preset.final_iters, preset.step_scale, preset.tolerance_m)
+            x = self._guide_x0(
+                x,
+                hint,  # type: ignore[arg-type]
+                hint_mask,  # type: ignore[arg-type]
+                preset.final_iters,
+                preset.step_scale,
+                preset.tolerance_m,
+                preset.bone_weight,
+            )
         t_loop = time.perf_counter()
         feats = self.denormalize(x)
         kp = decode_keypoints_torch(feats)

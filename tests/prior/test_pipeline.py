@@ -112,3 +112,22 @@ def test_bench_prior_prints_the_summary_line(tiny_checkpoint: Path, capsys: pyte
     keys = {"omnicontrol_s_per_sample", "fast_s_per_sample", "speedup", "omnicontrol_control_l2_m"}
     assert keys | {"fast_control_l2_m", "l2_ratio"} <= set(summary)
     assert summary["speedup"] > 0 and all(v == v for v in summary.values())  # no NaN
+
+
+def test_bone_term_keeps_the_forearm_when_the_wrist_is_dragged(tiny_checkpoint: Path) -> None:
+    """Without the bone term the guided wrist stretches its forearm; with it the length holds."""
+    from services.prior.guidance import bone_lengths
+
+    pipe = load_pipeline(tiny_checkpoint)
+    far = Constraint("right_wrist", (30,), ((0.6, -0.3, 1.1),))
+    hint, mask = dense_hints([far], 60)
+    forearm = embodiment.FEATURE_KEYPOINT_NAMES.index("right_wrist") - 1  # bone index of (elbow, wrist)
+    stretch = {}
+    for w in (0.0, 1.0):
+        preset = replace(PRESETS["fast"], steps=8, bone_weight=w)
+        out = pipe.sample(["a person reaches"] * 2, 60, preset, hint[None].repeat(2, 1, 1, 1),
+                          mask[None].repeat(2, 1, 1), torch.Generator().manual_seed(3))  # fmt: skip
+        assert float(out.control_error_m.max()) < 0.15, (w, out.control_error_m)
+        lengths = bone_lengths(out.keypoints)[:, :, forearm]  # (B, N)
+        stretch[w] = float((lengths[:, 30] / lengths.median(dim=1).values - 1).abs().mean())
+    assert stretch[1.0] < 0.5 * stretch[0.0], stretch
