@@ -136,7 +136,9 @@ def plan(args: argparse.Namespace, home: Path) -> tuple[list, list[tuple[str, st
 
 
 def _up(args: argparse.Namespace) -> int:
-    from services.common.redis_server import ensure_embedded
+    import redis
+
+    from services.common.redis_server import connect, embedded_url, ensure_embedded, stop_embedded
     from services.common.settings import CommonSettings, load_settings
     from services.common.supervisor import Supervisor
 
@@ -152,7 +154,12 @@ def _up(args: argparse.Namespace) -> int:
         for s in specs:
             print(f"{s.name:18s} dreamctl {' '.join(s.argv)}" + (f"   {s.url}" if s.url else ""))
         return 0
+    own_redis = False
     if not settings.redis_url:
+        try:
+            connect(embedded_url(home), home).ping()
+        except (redis.exceptions.ConnectionError, OSError):  # not running: we start it
+            own_redis = True
         print(f"redis     {ensure_embedded(home)}", flush=True)
     log_dir = home / "logs" / "up"
     sup = Supervisor(specs, log_dir, env=env)
@@ -171,5 +178,7 @@ def _up(args: argparse.Namespace) -> int:
     sup.run_forever()
     print("stopping…", file=sys.stderr, flush=True)
     codes = sup.stop()
+    if own_redis:  # started by us: stop it too (its AOF keeps every queued job for next time)
+        stop_embedded(home)
     print(f"stopped {len(codes)} processes", flush=True)
     return 0

@@ -13,8 +13,9 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+import redis
 
-from services.common.redis_server import stop_embedded
+from services.common.redis_server import connect, embedded_url, socket_path, stop_embedded
 
 _STARTED = re.compile(r"started (\S+) \(pid (\d+)\)")
 
@@ -46,6 +47,13 @@ def _alive(pid: int) -> bool:
     except ProcessLookupError:
         return False
     return True
+
+
+def _answers(home: Path) -> bool:
+    try:
+        return bool(connect(embedded_url(home), home).ping())
+    except (redis.exceptions.ConnectionError, OSError):
+        return False
 
 
 def _cli(*args: str, home: Path) -> subprocess.CompletedProcess[str]:
@@ -127,6 +135,7 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
                 break
             time.sleep(0.1)
         assert not any(_alive(p) for p in children)
+        assert not socket_path(home).exists() or not _answers(home), "up started Redis, so it stops it"
     finally:
         if proc.poll() is None:
             proc.kill()
