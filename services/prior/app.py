@@ -59,6 +59,7 @@ from services.prior.serving import (
     trajectory_arrays,
 )
 from services.prior.tasks import TASKS, TaskTemplate
+from services.prior.web import mount_web
 
 __all__ = ["create_app", "router"]
 
@@ -359,6 +360,7 @@ def create_app(settings: PriorSettings | None = None) -> FastAPI:
 
         torch.set_num_threads(settings.torch_threads)
     app = create_service_app("prior", settings, [router], readiness=ready, lifespan=lifespan)
+    mount_web(app)
     app.state.registry = registry
     app.state.prior_metrics = _metrics(app)
     return app
