@@ -43,6 +43,24 @@ services:
     depends_on: [redis]
     deploy: { replicas: 2 }
 
+  prior-api:   # needs a checkpoint in the artifact volume: dreamctl prior train --out /data/checkpoints/demo-prior
+    <<: *dreamctl
+    command: ["serve", "prior", "--checkpoint", "demo-prior", "--host", "0.0.0.0", "--port", "8102"]
+    ports: ["8102:8102"]
+    depends_on: [redis]
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8102/healthz')"]
+      interval: 10s
+      retries: 5
+    # On a GPU host (CUDA image) reserve a device:
+    # deploy: { resources: { reservations: { devices: [{ driver: nvidia, count: 1, capabilities: [gpu] }] } } }
+
+  prior-worker:
+    <<: *dreamctl
+    command: ["prior", "worker"]
+    depends_on: [redis]
+    deploy: { replicas: 1 }
+
   gateway:
     <<: *dreamctl
     command: ["serve", "gateway", "--host", "0.0.0.0", "--port", "8040"]
