@@ -34,6 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from protos.embodiment import DOF27_JOINT_INDICES, JOINT_NAMES, NUM_JOINTS, G1Embodiment
 from protos.errors import InvalidInput
+from protos.reference_motion import REFERENCE_OFFSETS_S, REFERENCE_ROOT_DIM
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
@@ -44,6 +45,8 @@ __all__ = [
     "HAND_COMMAND_NAMES",
     "METADATA_FILES",
     "OBSERVATION_TERMS",
+    "REFERENCE_FILE",
+    "REFERENCE_TERMS",
     "SCHEMA",
     "ObsTerm",
     "PolicyFormat",
@@ -79,12 +82,24 @@ OBSERVATION_TERMS: dict[str, int] = {
     "last_action": len(DOF27_JOINT_INDICES) + len(HAND_COMMAND_NAMES),
     "hand_state": len(HAND_COMMAND_NAMES),
     "object_pose_b": 7,
+    "ref_joint_pos": len(REFERENCE_OFFSETS_S) * NUM_JOINTS,
+    "ref_root": len(REFERENCE_OFFSETS_S) * REFERENCE_ROOT_DIM,
+    "ref_hand_state": len(REFERENCE_OFFSETS_S) * len(HAND_COMMAND_NAMES),
 }
 """Observation terms the robot side provides, name → size. ``base_ang_vel``: IMU gyro (rad/s);
 ``projected_gravity``: unit gravity in the IMU frame; ``base_quat``: IMU quaternion w x y z;
 ``joint_pos_rel``: q − default_joint_pos (29); ``joint_vel_rel``: dq (29); ``last_action``: the
 previous raw policy output (27 + 2); ``hand_state``: measured hand closure (2);
-``object_pose_b``: task object xyz + quat w x y z in the pelvis frame (7)."""
+``object_pose_b``: task object xyz + quat w x y z in the pelvis frame (7). The ``ref_*`` terms
+read the reference motion the policy tracks at t, t+0.1 s, t+0.2 s (``protos.reference_motion``):
+``ref_joint_pos`` (3 × 29, relative to the default pose), ``ref_root`` (3 × 10: height, gravity
+in the root frame, root-frame linear and angular velocity), ``ref_hand_state`` (3 × 2). A policy
+with reference terms carries its reference as :data:`REFERENCE_FILE` in its directory."""
+
+REFERENCE_TERMS: frozenset[str] = frozenset({"ref_joint_pos", "ref_root", "ref_hand_state"})
+"""Observation terms that need the policy's reference motion."""
+REFERENCE_FILE = "reference.npz"
+"""RobotTrajectory file, beside the policy, of the motion a reference-tracking policy follows."""
 
 
 def metadata_path_for(policy_path: str | Path) -> Path:

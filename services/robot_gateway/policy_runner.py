@@ -18,7 +18,16 @@ import numpy as np
 
 from protos.embodiment import G1Embodiment
 from protos.errors import InvalidInput
-from protos.policy import METADATA_FILES, PolicyInfo, PolicyMetadata, check_against_robot
+from protos.policy import (
+    METADATA_FILES,
+    REFERENCE_FILE,
+    REFERENCE_TERMS,
+    PolicyInfo,
+    PolicyMetadata,
+    check_against_robot,
+)
+from protos.reference_motion import ReferenceMotion
+from protos.trajectory import RobotTrajectory
 
 __all__ = [
     "LoadedPolicy",
@@ -26,6 +35,7 @@ __all__ = [
     "PolicyRunner",
     "TorchScriptRunner",
     "load_policy",
+    "load_reference",
     "resolve_metadata_path",
 ]
 
@@ -113,11 +123,28 @@ class LoadedPolicy:
         meta: Its metadata, checked against the robot.
         runner: The runtime.
         info: Summary for the API.
+        reference: The reference motion a reference-tracking policy follows (its
+            ``reference.npz``, at the policy's control rate), else None.
     """
 
     meta: PolicyMetadata
     runner: PolicyRunner
     info: PolicyInfo
+    reference: ReferenceMotion | None = None
+
+
+def load_reference(meta: PolicyMetadata, directory: Path) -> ReferenceMotion | None:
+    """The policy's reference motion when its observation has reference terms, else None.
+
+    Raises:
+        InvalidInput: Reference terms but no readable ``reference.npz`` beside the policy.
+    """
+    if not any(t.name in REFERENCE_TERMS for t in meta.observation):
+        return None
+    path = directory / REFERENCE_FILE
+    if not path.is_file():
+        raise InvalidInput("reference", f"the policy observes a reference motion but {path} does not exist")
+    return ReferenceMotion.from_trajectory(RobotTrajectory.load(path), meta.control_hz)
 
 
 def resolve_metadata_path(path: Path) -> Path:
@@ -157,6 +184,7 @@ def load_policy(path: Path, robot: G1Embodiment, control_hz: float) -> LoadedPol
     policy_path = meta_path.parent / meta.policy_file
     if not policy_path.is_file():
         raise InvalidInput("metadata.policy_file", f"{policy_path} does not exist")
+    reference = load_reference(meta, meta_path.parent)
     runner: PolicyRunner
     try:
         runner = TorchScriptRunner(policy_path) if meta.format == "torchscript" else OnnxRunner(policy_path)
@@ -181,4 +209,4 @@ def load_policy(path: Path, robot: G1Embodiment, control_hz: float) -> LoadedPol
         runtime=runner.runtime,
     )
     logger.info("loaded policy %s (%s via %s, sha256 %s)", meta.task, meta_path, runner.runtime, digest[:12])
-    return LoadedPolicy(meta=meta, runner=runner, info=info)
+    return LoadedPolicy(meta=meta, runner=runner, info=info, reference=reference)

@@ -80,7 +80,7 @@ class PolicySource:
         meta = policy.meta
         self.policy = policy
         self.name = f"{meta.task} ({Path(policy.info.metadata_path).name})"
-        self.builder = ObservationBuilder(meta)
+        self.builder = ObservationBuilder(meta, policy.reference)
         self.initial_pose = np.asarray(meta.default_joint_pos, dtype=np.float64)
         self.kp = np.asarray(meta.kp, dtype=np.float64)
         self.kd = np.asarray(meta.kd, dtype=np.float64)
@@ -96,6 +96,7 @@ class PolicySource:
     def reset(self) -> None:
         """Zero the last action and reset the policy's recurrent state."""
         self.last_action = np.zeros_like(self.last_action)
+        self.builder.reset()
         self.policy.runner.reset()
 
     def step(self, state: StateMsg) -> SourceOutput:

@@ -8,12 +8,25 @@ import pytest
 from protos.embodiment import g1
 from protos.errors import InvalidInput
 from protos.policy import OBSERVATION_TERMS, ObsTerm, default_metadata
+from protos.reference_motion import ReferenceMotion
 from protos.robot import StateMsg
+from protos.trajectory import RobotTrajectory
 from services.robot_gateway import observations as obs
 
 
+def _reference(frames: int = 20) -> ReferenceMotion:
+    t = np.arange(frames) / 50.0
+    traj = RobotTrajectory(
+        fps=50.0,
+        root_pos=np.stack([0.5 * t, 0 * t, 0.75 + 0 * t], 1),
+        root_quat=np.tile([1.0, 0, 0, 0], (frames, 1)),
+        joint_pos=np.tile(g1().default_pos, (frames, 1)) + t[:, None],
+    )
+    return ReferenceMotion.from_trajectory(traj, 50.0)
+
+
 def _inputs(**state: object) -> obs.ObsInputs:
-    return obs.ObsInputs(StateMsg(**state), np.arange(29.0), g1().default_pos)  # type: ignore[arg-type]
+    return obs.ObsInputs(StateMsg(**state), np.arange(29.0), g1().default_pos, (_reference(), 0))  # type: ignore[arg-type]
 
 
 def test_terms_cover_the_protocol_contract() -> None:
@@ -67,3 +80,24 @@ def test_builder_clips_and_rejects_unknown_terms() -> None:
     bad = meta.model_copy(update={"observation": [ObsTerm(name="height_scan", size=10)]})
     with pytest.raises(InvalidInput, match="height_scan"):
         obs.ObservationBuilder(bad)
+
+
+def test_reference_terms_play_the_reference_in_time() -> None:
+    ref = _reference()
+    meta = default_metadata(g1()).model_copy(
+        update={"observation": [ObsTerm(name="ref_joint_pos", size=87), ObsTerm(name="ref_root", size=30)]}
+    )
+    with pytest.raises(InvalidInput, match="reference"):
+        obs.ObservationBuilder(meta)
+    builder = obs.ObservationBuilder(meta, ref)
+    first = builder.build(StateMsg(), np.zeros(29))
+    second = builder.build(StateMsg(), np.zeros(29))
+    # joints move 1 rad/s: +0.02 per frame; windows at 0, 5, 10 frames ahead
+    np.testing.assert_allclose(first[:87].reshape(3, 29)[:, 0], [0.0, 0.1, 0.2], atol=1e-6)
+    np.testing.assert_allclose(second[:87].reshape(3, 29)[:, 0], [0.02, 0.12, 0.22], atol=1e-6)
+    root = first[87:].reshape(3, 10)
+    np.testing.assert_allclose(root[:, 0], 0.75, atol=1e-6)  # height
+    np.testing.assert_allclose(root[:, 1:4], [[0, 0, -1]] * 3, atol=1e-6)  # upright
+    np.testing.assert_allclose(root[:, 4], 0.5, atol=1e-5)  # forward speed in the root frame
+    builder.reset()
+    np.testing.assert_allclose(builder.build(StateMsg(), np.zeros(29)), first)
