@@ -1,0 +1,515 @@
+"""Vectorised MuJoCo G1 tracking environment implementing rsl-rl's ``VecEnv``.
+
+One policy step (50 Hz) = ``decimation`` physics steps of every environment in one call of
+``mujoco.rollout`` (C++ thread pool, GIL released; one ``MjModel`` copy per env for domain
+randomisation, one ``MjData`` per thread). The state between calls lives in one NumPy array of
+MuJoCo full-physics states; actions, mocap poses and weld activations enter as rollout "control"
+inputs. Python touches single environments only on reset, domain randomisation and hand
+attachment events.
+
+Observation groups: ``policy`` = the metadata layout of :func:`policy_observation_terms`
+(proprioception + reference at t, t+0.1, t+0.2 s + object pose in the root frame), built by the
+same functions the gateway uses (``protos.observations``), with noise; ``critic`` = the noiseless
+policy terms plus privileged root velocity and tracking errors.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import torch
+from mujoco import rollout
+from rsl_rl.env import VecEnv
+from tensordict import TensorDict
+
+from protos.embodiment import DOF27_JOINT_INDICES, NUM_JOINTS, g1
+from protos.observations import ObsSources, build_observation
+from protos.policy import CONTROL_HZ, DEFAULT_OBSERVATION, OBSERVATION_TERMS, ObsTerm
+from protos.reference_motion import ReferenceWindow, offsets_in_frames
+from protos.rotations import quat_mul_np, quat_to_mat_np
+from services.trainer.mdp import rewards as rw
+from services.trainer.mdp import terminations as tm
+from services.trainer.mdp.view import StepView
+from services.trainer.references import AdaptivePhaseSampler, ReferenceBank
+from services.trainer.scene import build_scene_model
+from services.trainer.tasks.base import TaskConfig
+
+__all__ = ["EnvConfig", "G1TrackingEnv", "policy_observation_terms"]
+
+_S = mujoco.mjtState
+STATE_SPEC = int(_S.mjSTATE_FULLPHYSICS)
+CONTROL_SPEC = int(_S.mjSTATE_CTRL | _S.mjSTATE_EQ_ACTIVE | _S.mjSTATE_MOCAP_POS | _S.mjSTATE_MOCAP_QUAT)
+
+
+def policy_observation_terms() -> list[ObsTerm]:
+    """The policy observation layout: the gateway's proprioceptive default plus the reference."""
+    return [
+        *DEFAULT_OBSERVATION,
+        ObsTerm(name="ref_joint_pos", size=OBSERVATION_TERMS["ref_joint_pos"]),
+        ObsTerm(name="ref_root", size=OBSERVATION_TERMS["ref_root"]),
+        ObsTerm(name="ref_hand_state", size=OBSERVATION_TERMS["ref_hand_state"]),
+    ]
+
+
+@dataclass(frozen=True, kw_only=True)
+class EnvConfig:
+    """Simulation settings."""
+
+    physics_dt: float = 0.005
+    """Physics (and PD) step, s: 200 Hz (DESIGN.md: 200–500 Hz; mjlab's G1 uses 0.005)."""
+    control_hz: float = CONTROL_HZ
+    """Policy rate, Hz (paper §III-C: 50)."""
+    action_scale: float = 0.25
+    """rad per unit action (legged_gym / mjlab G1)."""
+    action_clip: float = 10.0
+    """Raw actions are clipped to ±this (rsl-rl's Gaussian is unbounded)."""
+    hand_time_constant_s: float = 0.1
+    """Lag of the hand closure behind its command (the sim robot's)."""
+    attach_distance_m: float = 0.08
+    """A closed hand this close to a graspable object's centre welds it."""
+    soft_limit_factor: float = 0.95
+    """Joint-limit cost starts at this fraction of the range."""
+    threads: int = 1
+    """Rollout threads (0/1: the calling thread)."""
+    randomize: bool = True
+    """Domain randomisation on (off for deterministic tests and evaluation without DR)."""
+    adaptive_sampling: bool = True
+    """Failure-adaptive start phases (else every episode starts at frame 0 of a random clip)."""
+
+    @property
+    def decimation(self) -> int:
+        """Physics steps per policy step."""
+        return max(1, round(1.0 / (self.control_hz * self.physics_dt)))
+
+
+class G1TrackingEnv(VecEnv):
+    """N G1s tracking references of a :class:`ReferenceBank` in a task's scene."""
+
+    def __init__(
+        self,
+        task: TaskConfig,
+        bank: ReferenceBank,
+        num_envs: int,
+        cfg: EnvConfig | None = None,
+        seed: int = 0,
+    ) -> None:
+        """Build the model copies, the thread pool and reset every env."""
+        self.task, self.bank, self.num_envs = task, bank, int(num_envs)
+        self.env_cfg = cfg or EnvConfig()
+        self.cfg = {"task": task.name, "num_envs": num_envs}
+        self.device = "cpu"
+        self.rng = np.random.default_rng(seed)
+        self.scene = build_scene_model(task.objects(), self.env_cfg.physics_dt)
+        base = self.scene.model
+        self.models = [copy.copy(base) for _ in range(self.num_envs)]
+        self._base_friction = base.geom_friction[:, 0].copy()
+        self._base_mass = base.body_mass.copy()
+        self._base_ipos = base.body_ipos.copy()
+        self._mass_bodies = [
+            mujoco.mj_name2id(base, mujoco.mjtObj.mjOBJ_BODY, b) for b in ("pelvis", "torso_link")
+        ]
+        self._torso = self._mass_bodies[1]
+        nthread = max(0, self.env_cfg.threads if self.env_cfg.threads > 1 else 0)
+        self.pool = rollout.Rollout(nthread=nthread)
+        self.datas = [mujoco.MjData(base) for _ in range(max(1, nthread))]
+        self._scratch = mujoco.MjData(base)
+        self.nq, self.nv, self.nu = base.nq, base.nv, base.nu
+        self.nstate = mujoco.mj_stateSize(base, STATE_SPEC)
+        self.ncontrol = mujoco.mj_stateSize(base, CONTROL_SPEC)
+        self._qpos0, self._qvel0 = 1, 1 + self.nq
+        self._eq0 = self.nu
+        self._mocap_pos0 = self.nu + base.neq
+        self._mocap_quat0 = self._mocap_pos0 + 3 * base.nmocap
+        robot = g1()
+        self.robot = robot
+        self.default_pos = robot.lock_waist(robot.default_pos)
+        self.action_idx = np.array(DOF27_JOINT_INDICES)
+        self.num_actions = len(DOF27_JOINT_INDICES) + 2
+        mid, half = (robot.pos_upper + robot.pos_lower) / 2, (robot.pos_upper - robot.pos_lower) / 2
+        f = self.env_cfg.soft_limit_factor
+        self._limits = (torch.tensor(mid - f * half), torch.tensor(mid + f * half))
+        self._effort = torch.tensor(robot.effort_limit)
+        self.obs_terms = policy_observation_terms()
+        self.hz = self.env_cfg.control_hz
+        self.offsets = offsets_in_frames(self.hz)
+        self.max_episode_length = round(task.episode_s * self.hz)
+        self.sampler = AdaptivePhaseSampler(bank, seed=seed)
+        n = self.num_envs
+        self.state = np.zeros((n, self.nstate))
+        self.control = np.zeros((n, self.ncontrol))
+        self._control_steps = np.zeros((n, self.env_cfg.decimation, self.ncontrol))
+        self._state_out = np.zeros((n, self.env_cfg.decimation, self.nstate))
+        self._sensor_out = np.zeros((n, self.env_cfg.decimation, base.nsensordata))
+        self.sensors = np.zeros((n, base.nsensordata))
+        self.clip = np.zeros(n, dtype=np.int64)
+        self.frame = np.zeros(n, dtype=np.int64)
+        self.start_frame = np.zeros(n, dtype=np.int64)
+        self.start_bin = np.zeros(n, dtype=np.int64)
+        self.episode_length_buf = torch.zeros(n, dtype=torch.long)
+        self.action = np.zeros((n, self.num_actions))
+        self.prev_action = np.zeros((n, self.num_actions))
+        self.hand_state = np.zeros((n, 2))
+        self.attached = np.full((n, 2), -1, dtype=np.int64)
+        self.target_pos = np.zeros((n, 3))
+        self.goal_frame = np.zeros(n, dtype=np.int64)
+        self.object_rest = np.zeros((n, 3))
+        self.push_timer = np.zeros(n)
+        self.success = np.zeros(n, dtype=bool)
+        self.min_error = np.full(n, np.inf)
+        self.stats = {"episodes": 0, "eligible": 0, "successes": 0, "error_sum": 0.0, "errors": 0}
+        """Running counts over finished episodes (the trainer reads and clears them per iteration)."""
+        self._reset(np.arange(n))
+        self._obs = self._observe()
+
+    # ------------------------------------------------------------------ VecEnv
+
+    def get_observations(self) -> TensorDict:
+        """The current observations (``policy``, ``critic``)."""
+        return self._obs
+
+    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        """Apply ``actions`` (N, 29): 27 joint offsets then 2 hand commands; one 50 Hz step."""
+        cfg = self.env_cfg
+        a = np.clip(actions.detach().cpu().numpy().astype(np.float64), -cfg.action_clip, cfg.action_clip)
+        self.prev_action, self.action = self.action, a
+        target = np.tile(self.default_pos, (self.num_envs, 1))
+        target[:, self.action_idx] += cfg.action_scale * a[:, : len(self.action_idx)]
+        alpha = min(1.0, 1.0 / (self.hz * cfg.hand_time_constant_s))
+        self.hand_state += alpha * ((a[:, len(self.action_idx) :] > 0.0) - self.hand_state)
+        self._update_attachments()
+        self.control[:, self.scene.actuator] = target
+        self._control_steps[:] = self.control[:, None, :]
+        self.pool.rollout(
+            self.models,
+            self.datas,
+            self.state,
+            self._control_steps,
+            control_spec=CONTROL_SPEC,
+            nstep=cfg.decimation,
+            state=self._state_out,
+            sensordata=self._sensor_out,
+            skip_checks=True,
+        )
+        self.state[:] = self._state_out[:, -1]
+        self.sensors[:] = self._sensor_out[:, -1]
+        self._last_target = target
+        self.frame += 1
+        self.episode_length_buf += 1
+        view = self.view()
+        reward, terms = self._reward(view)
+        terminated = self._terminated(view)
+        clip_end = self.frame >= self.bank.clip_len[self.clip] - 1
+        time_out = clip_end | (self.episode_length_buf.numpy() >= self.max_episode_length)
+        self.success |= self.task.success(view).numpy()
+        self.min_error = np.minimum(self.min_error, self.task.control_error(view).numpy())
+        done = terminated | time_out
+        extras: dict = {"time_outs": torch.from_numpy(time_out & ~terminated), "log": {}}
+        for name, value in terms.items():
+            extras["log"][f"/reward/{name}"] = value.mean()
+        ids = np.flatnonzero(done)
+        if ids.size:
+            self._finish(ids, terminated[ids], extras["log"])
+            self._reset(ids)
+        self._push()
+        self._obs = self._observe()
+        return self._obs, reward.float(), torch.from_numpy(done), extras
+
+    # ------------------------------------------------------------------ state views
+
+    def _ref_index(self, offset: np.ndarray | int = 0) -> np.ndarray:
+        frame = np.clip(self.frame + offset, 0, self.bank.clip_len[self.clip] - 1)
+        return self.bank.clip_start[self.clip] + frame
+
+    def _object_world(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3), (N, 4) pose of the first scene object (zeros / identity without one)."""
+        n = self.num_envs
+        objects = self.scene.objects
+        if not objects:
+            return np.zeros((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1))
+        name = objects[0].name
+        if name in self.scene.mocap_of:
+            k = self.scene.mocap_of[name]
+            pos = self.control[:, self._mocap_pos0 + 3 * k : self._mocap_pos0 + 3 * k + 3]
+            quat = self.control[:, self._mocap_quat0 + 4 * k : self._mocap_quat0 + 4 * k + 4]
+            return pos.copy(), quat.copy()
+        adr = self._qpos0 + self.scene.free_qpos_of.get(name, 0)
+        if name in self.scene.free_qpos_of:
+            return self.state[:, adr : adr + 3].copy(), self.state[:, adr + 3 : adr + 7].copy()
+        return np.tile(objects[0].pos, (n, 1)), np.tile(objects[0].quat, (n, 1))
+
+    def view(self) -> StepView:
+        """The current :class:`StepView` (torch, float64)."""
+        s, sc = self.state, self.scene
+        qpos, qvel = s[:, self._qpos0 : self._qpos0 + self.nq], s[:, self._qvel0 : self._qvel0 + self.nv]
+        q, dq = qpos[:, sc.qpos_adr], qvel[:, sc.qvel_adr]
+        target = getattr(self, "_last_target", np.tile(self.default_pos, (self.num_envs, 1)))
+        tau = np.clip(
+            self.robot.kp * (target - q) - self.robot.kd * dq,
+            -self.robot.effort_limit,
+            self.robot.effort_limit,
+        )
+        idx = self._ref_index()
+        b = self.bank
+        obj_pos, _ = self._object_world()
+        slide = np.zeros(self.num_envs)
+        if sc.slide_qpos_of:
+            slide = s[:, self._qpos0 + next(iter(sc.slide_qpos_of.values()))]
+        t = torch.from_numpy
+        return StepView(
+            frame=t(self.frame.copy()),
+            root_pos=t(qpos[:, :3].copy()),
+            root_quat=t(qpos[:, 3:7] / np.linalg.norm(qpos[:, 3:7], axis=1, keepdims=True)),
+            root_lin_vel_w=t(qvel[:, :3].copy()),
+            root_ang_vel_b=t(qvel[:, 3:6].copy()),
+            q=t(q.copy()),
+            dq=t(dq.copy()),
+            torque=t(tau),
+            key_pos=t(self.sensors[:, sc.key_pos].copy()),
+            foot_vel=t(self.sensors[:, sc.foot_vel].copy()),
+            foot_z=t(self.sensors[:, sc.key_pos[4:6, 2]].copy()),
+            action=t(self.action.copy()),
+            prev_action=t(self.prev_action.copy()),
+            ref_root_pos=t(b.root_pos[idx]),
+            ref_root_quat=t(b.root_quat[idx]),
+            ref_root_lin_vel_w=t(b.root_lin_vel_w[idx]),
+            ref_root_ang_vel_b=t(b.root_ang_vel_b[idx]),
+            ref_q=t(b.joint_pos[idx]),
+            ref_key_pos=t(b.key_pos[idx]),
+            pos_lower=self._limits[0],
+            pos_upper=self._limits[1],
+            effort_limit=self._effort,
+            object_pos=t(obj_pos),
+            object_rest_pos=t(self.object_rest.copy()),
+            slide_pos=t(np.asarray(slide, dtype=np.float64).copy()),
+            target_pos=t(self.target_pos.copy()),
+            goal_frame=t(self.goal_frame.copy()),
+        )
+
+    # ------------------------------------------------------------------ MDP
+
+    def _reward(self, v: StepView) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        w = self.task.tracking
+        terms = {
+            "root_pos": (w.root_pos, rw.root_pos(v)),
+            "root_ori": (w.root_ori, rw.root_ori(v)),
+            "body_pos": (w.body_pos, rw.body_pos(v)),
+            "joint_pos": (w.joint_pos, rw.joint_pos(v)),
+            "root_lin_vel": (w.root_lin_vel, rw.root_lin_vel(v)),
+            "root_ang_vel": (w.root_ang_vel, rw.root_ang_vel(v)),
+            "action_rate": (w.action_rate, rw.action_rate(v)),
+            "joint_limits": (w.joint_limits, rw.joint_limits(v)),
+            "torques": (w.torques, rw.torques(v)),
+            "foot_slip": (w.foot_slip, rw.foot_slip(v)),
+            "root_planar_velocity": (w.root_planar_velocity, rw.root_planar_velocity(v)),
+            "task": (self.task.task_weight, self.task.task_reward(v)),
+        }
+        weighted = {k: wt * val for k, (wt, val) in terms.items() if wt != 0.0}
+        total = torch.stack(list(weighted.values())).sum(0) if weighted else torch.zeros(self.num_envs)
+        return total, weighted
+
+    def _terminated(self, v: StepView) -> np.ndarray:
+        task = self.task
+        out = tm.root_height(v, task.termination_height_m) | tm.root_tilt(v, task.termination_tilt)
+        out |= tm.end_effector_height(v, task.termination_end_effector_m)
+        return out.numpy() | ~np.isfinite(self.state).all(axis=1)
+
+    def _finish(self, ids: np.ndarray, failed: np.ndarray, log: dict) -> None:
+        if self.env_cfg.adaptive_sampling:
+            self.sampler.update(self.start_bin[ids], failed)
+        # only episodes that started before the window opened say whether the task was achieved
+        eligible = self.start_frame[ids] < self.goal_frame[ids] - round(self.task.window_s * self.hz)
+        st = self.stats
+        st["episodes"] += int(ids.size)
+        st["eligible"] += int(eligible.sum())
+        st["successes"] += int((self.success[ids] & eligible).sum())
+        errors = self.min_error[ids][eligible & np.isfinite(self.min_error[ids])]
+        st["error_sum"] += float(errors.sum())
+        st["errors"] += int(errors.size)
+        log["/episode/terminated"] = torch.tensor(float(failed.mean()))
+        if eligible.any():
+            log["/task/success"] = torch.tensor(float(self.success[ids][eligible].mean()))
+
+    # ------------------------------------------------------------------ resets and randomisation
+
+    def _reset(self, ids: np.ndarray) -> None:
+        cfg, dr, b = self.env_cfg, self.task.domain, self.bank
+        k = ids.size
+        if cfg.adaptive_sampling:
+            bins, clips, frames = self.sampler.sample(k)
+        else:
+            bins, clips, frames = (
+                np.zeros(k, dtype=np.int64),
+                self.rng.integers(0, b.num_clips, k),
+                np.zeros(k, dtype=np.int64),
+            )
+        self.start_bin[ids], self.clip[ids], self.frame[ids], self.start_frame[ids] = (
+            bins,
+            clips,
+            frames,
+            frames,
+        )
+        idx = b.clip_start[clips] + frames
+        noise = cfg.randomize
+        qpos = np.zeros((k, self.nq))
+        qvel = np.zeros((k, self.nv))
+        qpos[:, :3] = b.root_pos[idx]
+        qpos[:, 3:7] = b.root_quat[idx]
+        jp = b.joint_pos[idx] + (
+            self.rng.uniform(-1, 1, (k, NUM_JOINTS)) * dr.init_joint_pos if noise else 0.0
+        )
+        qpos[:, self.scene.qpos_adr] = np.clip(jp, self.robot.pos_lower, self.robot.pos_upper)
+        if noise:
+            qpos[:, :2] += self.rng.uniform(-1, 1, (k, 2)) * dr.init_root_pos_m
+        qvel[:, :3] = b.root_lin_vel_w[idx]
+        qvel[:, 3:6] = b.root_ang_vel_b[idx]
+        qvel[:, self.scene.qvel_adr] = b.joint_vel[idx]
+        self.control[ids, self._eq0 : self._eq0 + self.scene.model.neq] = 0.0
+        self.attached[ids] = -1
+        for j, i in enumerate(ids):
+            c = int(clips[j])
+            s, n = int(b.clip_start[c]), int(b.clip_len[c])
+            ep = self.task.episode(b.tasks[c], b.hand_pos[s : s + n], b.key_pos[s : s + n], self.rng)
+            self.target_pos[i], self.goal_frame[i] = ep.target_pos, ep.goal_frame
+            self.object_rest[i] = ep.target_pos
+            for o_idx, obj in enumerate(self.scene.objects):
+                pose = ep.object_poses.get(obj.name, np.r_[obj.pos, obj.quat])
+                if o_idx == 0:
+                    self.object_rest[i] = pose[:3]
+                if obj.name in self.scene.mocap_of:
+                    m = self.scene.mocap_of[obj.name]
+                    self.control[i, self._mocap_pos0 + 3 * m : self._mocap_pos0 + 3 * m + 3] = pose[:3]
+                    self.control[i, self._mocap_quat0 + 4 * m : self._mocap_quat0 + 4 * m + 4] = pose[3:]
+                elif obj.name in self.scene.free_qpos_of:
+                    a = self.scene.free_qpos_of[obj.name]
+                    qpos[j, a : a + 7] = pose
+            if noise:
+                self._randomize_model(int(i))
+        state = np.zeros((k, self.nstate))
+        state[:, self._qpos0 : self._qpos0 + self.nq] = qpos
+        state[:, self._qvel0 : self._qvel0 + self.nv] = qvel
+        self.state[ids] = state
+        self.sensors[ids] = 0.0
+        self.sensors[np.ix_(ids, self.scene.key_pos.reshape(-1))] = b.key_pos[idx].reshape(k, -1)
+        self.hand_state[ids] = b.hand_state[idx]
+        self.action[ids] = 0.0
+        self.prev_action[ids] = 0.0
+        self.episode_length_buf[torch.from_numpy(ids)] = 0
+        self.success[ids] = False
+        self.min_error[ids] = np.inf
+        lo, hi = self.task.domain.push_interval_s
+        self.push_timer[ids] = self.rng.uniform(lo, hi, k)
+
+    def _randomize_model(self, i: int) -> None:
+        dr, m = self.task.domain, self.models[i]
+        m.geom_friction[:, 0] = self._base_friction * self.rng.uniform(*dr.friction)
+        m.body_mass[self._mass_bodies] = self._base_mass[self._mass_bodies] * self.rng.uniform(
+            *dr.mass_scale, 2
+        )
+        m.body_ipos[self._torso] = self._base_ipos[self._torso] + self.rng.uniform(-1, 1, 3) * dr.com_offset_m
+
+    def _push(self) -> None:
+        if not self.env_cfg.randomize:
+            return
+        self.push_timer -= 1.0 / self.hz
+        due = np.flatnonzero(self.push_timer <= 0.0)
+        if due.size:
+            v = self.task.domain.push_velocity
+            self.state[due, self._qvel0 : self._qvel0 + 2] += self.rng.uniform(-v, v, (due.size, 2))
+            lo, hi = self.task.domain.push_interval_s
+            self.push_timer[due] = self.rng.uniform(lo, hi, due.size)
+
+    def _update_attachments(self) -> None:
+        """Weld a graspable object to a closed hand near it; release it when the hand opens."""
+        sc = self.scene
+        if not sc.weld_of:
+            return
+        closed = self.hand_state > 0.5
+        hands = self.sensors[:, sc.hand_pos]  # (N, 2, 3)
+        for h in range(2):
+            release = np.flatnonzero((self.attached[:, h] >= 0) & ~closed[:, h])
+            for i in release:
+                self.control[i, self._eq0 + self.attached[i, h]] = 0.0
+                self.attached[i, h] = -1
+            for name in sc.free_qpos_of:
+                eq = sc.weld_of[(h, name)]
+                a = self._qpos0 + sc.free_qpos_of[name]
+                near = (
+                    np.linalg.norm(hands[:, h] - self.state[:, a : a + 3], axis=1)
+                    < self.env_cfg.attach_distance_m
+                )
+                for i in np.flatnonzero(near & closed[:, h] & (self.attached[:, h] < 0)):
+                    self._attach(int(i), h, eq)
+
+    def _attach(self, i: int, hand: int, eq: int) -> None:
+        """Set weld ``eq`` of env ``i`` to the current hand-object relative pose and activate it."""
+        m, d = self.models[i], self._scratch
+        mujoco.mj_setState(m, d, self.state[i], STATE_SPEC)
+        mujoco.mj_kinematics(m, d)
+        b1, b2 = int(m.eq_obj1id[eq]), int(m.eq_obj2id[eq])
+        R1 = d.xmat[b1].reshape(3, 3)
+        m.eq_data[eq, 0:3] = 0.0  # anchor at body2's origin, in body2's frame
+        m.eq_data[eq, 3:6] = R1.T @ (d.xpos[b2] - d.xpos[b1])
+        q1_inv = d.xquat[b1] * np.array([1.0, -1, -1, -1])
+        m.eq_data[eq, 6:10] = quat_mul_np(q1_inv, d.xquat[b2])
+        m.eq_data[eq, 10] = 1.0
+        self.control[i, self._eq0 + eq] = 1.0
+        self.attached[i, hand] = eq
+
+    # ------------------------------------------------------------------ observations
+
+    def _window(self) -> ReferenceWindow:
+        b = self.bank
+        last = b.clip_len[self.clip][:, None] - 1
+        idx = b.clip_start[self.clip][:, None] + np.clip(self.frame[:, None] + self.offsets[None, :], 0, last)
+        return ReferenceWindow(b.joint_pos[idx], b.root_features[idx], b.hand_state[idx])
+
+    def sources(self, noise: bool) -> ObsSources:
+        """The shared observation inputs of every env (with sensor noise when ``noise``)."""
+        s, sc = self.state, self.scene
+        qpos, qvel = s[:, self._qpos0 : self._qpos0 + self.nq], s[:, self._qvel0 : self._qvel0 + self.nv]
+        quat, gyro = qpos[:, 3:7].copy(), qvel[:, 3:6].copy()  # imu_in_pelvis is aligned with the pelvis
+        q, dq = qpos[:, sc.qpos_adr].copy(), qvel[:, sc.qvel_adr].copy()
+        if noise:
+            nz = self.task.domain.obs_noise
+            gyro += self.rng.uniform(-1, 1, gyro.shape) * nz.get("base_ang_vel", 0.0)
+            q += self.rng.uniform(-1, 1, q.shape) * nz.get("joint_pos_rel", 0.0)
+            dq += self.rng.uniform(-1, 1, dq.shape) * nz.get("joint_vel_rel", 0.0)
+            tilt = nz.get("projected_gravity", 0.0)
+            quat = quat + self.rng.uniform(-1, 1, quat.shape) * tilt / 2.0
+        obj_pos, obj_quat = self._object_world()
+        R_wp = quat_to_mat_np(qpos[:, 3:7])
+        pos_b = np.einsum("nji,nj->ni", R_wp, obj_pos - qpos[:, :3])
+        quat_b = quat_mul_np(qpos[:, 3:7] * np.array([1.0, -1, -1, -1]), obj_quat)
+        return ObsSources(
+            imu_quat=quat,
+            gyro=gyro,
+            q=q,
+            dq=dq,
+            hand_state=self.hand_state.copy(),
+            object_pose=np.concatenate([pos_b, quat_b], axis=1),
+            last_action=self.action.copy(),
+            default_joint_pos=self.default_pos,
+            reference=self._window(),
+        )
+
+    def _observe(self) -> TensorDict:
+        noisy = self.env_cfg.randomize
+        policy = build_observation(self.obs_terms, self.sources(noise=noisy))
+        clean = build_observation(self.obs_terms, self.sources(noise=False)) if noisy else policy
+        v = self.view()
+        R_wp = quat_to_mat_np(v.root_quat.numpy())
+        lin_b = np.einsum("nji,nj->ni", R_wp, v.root_lin_vel_w.numpy())
+        root_err = (v.ref_root_pos - v.root_pos).numpy()
+        rel = (v.key_pos - v.root_pos[:, None]) - (v.ref_key_pos - v.ref_root_pos[:, None])
+        critic = np.concatenate([clean, lin_b, root_err, rel.reshape(self.num_envs, -1).numpy()], axis=1)
+        return TensorDict(
+            {"policy": torch.from_numpy(policy), "critic": torch.from_numpy(critic.astype(np.float32))},
+            batch_size=[self.num_envs],
+        )
+
+    def close(self) -> None:
+        """Stop the rollout thread pool."""
+        self.pool.close()

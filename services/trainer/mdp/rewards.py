@@ -1,0 +1,93 @@
+"""Tracking rewards and regularisers: pure functions ``(StepView, **params) -> Tensor[N]``.
+
+Tracking terms are BeyondMimic's kernels ``exp(−err² / σ²)`` with DESIGN.md's σ: 0.3 m for
+positions, 0.4 rad for orientations (and joint angles), 1.0 m/s, 3.14 rad/s. Regularisers return
+a non-negative cost; their config weight is negative. Weights live only in the task config.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from services.trainer.mdp.view import StepView
+
+__all__ = [
+    "action_rate",
+    "body_pos",
+    "foot_slip",
+    "joint_limits",
+    "joint_pos",
+    "quat_angle",
+    "root_ang_vel",
+    "root_lin_vel",
+    "root_ori",
+    "root_planar_velocity",
+    "root_pos",
+    "torques",
+]
+
+
+def quat_angle(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Geodesic angle (N,) between (N, 4) unit quaternions, rad."""
+    dot = torch.abs(torch.sum(a * b, dim=-1)).clamp(max=1.0)
+    return 2.0 * torch.acos(dot)
+
+
+def root_pos(v: StepView, sigma: float = 0.3) -> torch.Tensor:
+    """exp(−|p_root − p_ref|² / σ²)."""
+    return torch.exp(-torch.sum((v.root_pos - v.ref_root_pos) ** 2, -1) / sigma**2)
+
+
+def root_ori(v: StepView, sigma: float = 0.4) -> torch.Tensor:
+    """exp(−angle(q_root, q_ref)² / σ²)."""
+    return torch.exp(-(quat_angle(v.root_quat, v.ref_root_quat) ** 2) / sigma**2)
+
+
+def body_pos(v: StepView, sigma: float = 0.3) -> torch.Tensor:
+    """exp(−mean_k |(p_k − p_root) − (p̂_k − p̂_root)|² / σ²): key bodies relative to the root."""
+    rel = v.key_pos - v.root_pos[:, None]
+    ref = v.ref_key_pos - v.ref_root_pos[:, None]
+    return torch.exp(-torch.mean(torch.sum((rel - ref) ** 2, -1), -1) / sigma**2)
+
+
+def joint_pos(v: StepView, sigma: float = 0.4) -> torch.Tensor:
+    """exp(−mean_j (q_j − q̂_j)² / σ²)."""
+    return torch.exp(-torch.mean((v.q - v.ref_q) ** 2, -1) / sigma**2)
+
+
+def root_lin_vel(v: StepView, sigma: float = 1.0) -> torch.Tensor:
+    """exp(−|v_root − v_ref|² / σ²), world frame."""
+    return torch.exp(-torch.sum((v.root_lin_vel_w - v.ref_root_lin_vel_w) ** 2, -1) / sigma**2)
+
+
+def root_ang_vel(v: StepView, sigma: float = 3.14) -> torch.Tensor:
+    """exp(−|ω_root − ω_ref|² / σ²), root frames."""
+    return torch.exp(-torch.sum((v.root_ang_vel_b - v.ref_root_ang_vel_b) ** 2, -1) / sigma**2)
+
+
+def action_rate(v: StepView) -> torch.Tensor:
+    """|a_t − a_{t−1}|² (cost)."""
+    return torch.sum((v.action - v.prev_action) ** 2, -1)
+
+
+def joint_limits(v: StepView) -> torch.Tensor:
+    """Σ_j distance beyond the soft joint limits, rad (cost)."""
+    below = (v.pos_lower - v.q).clamp(min=0.0)
+    above = (v.q - v.pos_upper).clamp(min=0.0)
+    return torch.sum(below + above, -1)
+
+
+def torques(v: StepView) -> torch.Tensor:
+    """Σ_j (τ_j / τ_max,j)² (cost; normalised so that every joint counts alike)."""
+    return torch.sum((v.torque / v.effort_limit) ** 2, -1)
+
+
+def foot_slip(v: StepView, contact_height: float = 0.05) -> torch.Tensor:
+    """Σ_feet |v_xy|² of feet below ``contact_height`` (in contact), (m/s)² (cost)."""
+    contact = (v.foot_z < contact_height).to(v.foot_vel.dtype)
+    return torch.sum(torch.sum(v.foot_vel[..., :2] ** 2, -1) * contact, -1)
+
+
+def root_planar_velocity(v: StepView) -> torch.Tensor:
+    """|v_xy|² + ω_z² of the root (cost; Deep Squat and Bimanual Pick, paper appendix)."""
+    return torch.sum(v.root_lin_vel_w[:, :2] ** 2, -1) + v.root_ang_vel_b[:, 2] ** 2

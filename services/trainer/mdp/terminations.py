@@ -1,0 +1,34 @@
+"""Early terminations: pure functions ``(StepView, **params) -> BoolTensor[N]`` (BeyondMimic's)."""
+
+from __future__ import annotations
+
+import torch
+
+from services.trainer.mdp.view import StepView
+
+__all__ = ["end_effector_height", "root_height", "root_tilt"]
+
+_END_EFFECTORS = (4, 5, 10, 11)
+"""Indices in ``scene.KEY_BODIES`` of the ankles and wrists."""
+
+
+def _gravity_b(quat: torch.Tensor) -> torch.Tensor:
+    w, x, y, z = quat.unbind(-1)
+    return -torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)
+
+
+def root_height(v: StepView, threshold: float = 0.25) -> torch.Tensor:
+    """|z_root − ẑ_root| above ``threshold`` m."""
+    return torch.abs(v.root_pos[:, 2] - v.ref_root_pos[:, 2]) > threshold
+
+
+def root_tilt(v: StepView, threshold: float = 0.8) -> torch.Tensor:
+    """|g_b − ĝ_b| above ``threshold`` (gravity in the root frame; 0.8 ≈ 47°)."""
+    return torch.linalg.norm(_gravity_b(v.root_quat) - _gravity_b(v.ref_root_quat), dim=-1) > threshold
+
+
+def end_effector_height(v: StepView, threshold: float = 0.25) -> torch.Tensor:
+    """Any ankle or wrist height off the reference's by more than ``threshold`` m."""
+    idx = list(_END_EFFECTORS)
+    err = torch.abs(v.key_pos[:, idx, 2] - v.ref_key_pos[:, idx, 2])
+    return torch.any(err > threshold, dim=-1)

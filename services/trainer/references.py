@@ -1,0 +1,209 @@
+"""Reference motions for tracking: loading, per-frame targets (FK), failure-adaptive start phases.
+
+A :class:`ReferenceBank` holds every clip of a batch at the control rate, concatenated frame-wise
+so that the env indexes all N environments' targets with one fancy-index per step. Key-body and
+hand positions come from forward kinematics of the reference on the G1 model, once, at load.
+
+:class:`AdaptivePhaseSampler` draws episode starts (clip, frame) from 1-s bins weighted by their
+recent failure rate plus a uniform floor (BeyondMimic's adaptive sampling): the bins where the
+policy falls are replayed more often.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from protos.embodiment import JOINT_NAMES, load_model
+from protos.errors import InvalidInput
+from protos.reference_motion import ReferenceMotion
+from protos.tasks import TaskInstance
+from protos.trajectory import RobotTrajectory
+from services.trainer.scene import HANDS, KEY_BODIES
+
+__all__ = ["AdaptivePhaseSampler", "ReferenceBank", "load_trajectories"]
+
+logger = logging.getLogger(__name__)
+
+
+def load_trajectories(path: Path) -> list[RobotTrajectory]:
+    """Every RobotTrajectory ``.npz`` in a directory (sorted by name), or one file.
+
+    Raises:
+        InvalidInput: ``references`` missing, empty, or a file that is not a RobotTrajectory.
+    """
+    if path.is_file():
+        files = [path]
+    elif path.is_dir():
+        files = sorted(path.glob("*.npz"))
+    else:
+        raise InvalidInput("references", f"{path} does not exist")
+    if not files:
+        raise InvalidInput("references", f"{path} holds no .npz RobotTrajectory files")
+    return [RobotTrajectory.load(f) for f in files]
+
+
+def _task_of(traj: RobotTrajectory) -> TaskInstance | None:
+    raw = traj.meta.get("task") if isinstance(traj.meta, dict) else None
+    if raw is None:
+        return None
+    try:
+        return TaskInstance.model_validate(raw)
+    except ValueError:
+        logger.warning("ignoring malformed meta.task of %s", traj.source or "a reference")
+        return None
+
+
+@dataclass(frozen=True)
+class ReferenceBank:
+    """All clips of a batch at the control rate, concatenated (F frames in total, C clips).
+
+    Attributes:
+        hz: Frame rate (control rate), Hz.
+        motions: The clips.
+        tasks: Per clip, the task instance it was generated for (prior batches), else None.
+        clip_start: (C,) first frame of each clip in the concatenation.
+        clip_len: (C,) frames per clip.
+        joint_pos: (F, 29) rad.
+        joint_vel: (F, 29) rad/s.
+        root_pos: (F, 3) m.
+        root_quat: (F, 4) w x y z.
+        root_lin_vel_w: (F, 3) world-frame root velocity, m/s.
+        root_ang_vel_b: (F, 3) root-frame angular velocity, rad/s.
+        root_features: (F, 10) the ``ref_root`` observation quantities (``ReferenceMotion.root``).
+        hand_state: (F, 2) hand commands.
+        key_pos: (F, len(KEY_BODIES), 3) key-body positions, m.
+        hand_pos: (F, 2, 3) hand site positions, m.
+        object_pose: (F, 7) object pose (NaN where the clip has none).
+    """
+
+    hz: float
+    motions: tuple[ReferenceMotion, ...]
+    tasks: tuple[TaskInstance | None, ...]
+    clip_start: np.ndarray
+    clip_len: np.ndarray
+    joint_pos: np.ndarray
+    joint_vel: np.ndarray
+    root_pos: np.ndarray
+    root_quat: np.ndarray
+    root_lin_vel_w: np.ndarray
+    root_ang_vel_b: np.ndarray
+    root_features: np.ndarray
+    hand_state: np.ndarray
+    key_pos: np.ndarray
+    hand_pos: np.ndarray
+    object_pose: np.ndarray
+
+    @property
+    def num_clips(self) -> int:
+        """Number of clips C."""
+        return len(self.motions)
+
+    @classmethod
+    def from_trajectories(cls, trajectories: Sequence[RobotTrajectory], hz: float) -> ReferenceBank:
+        """Resample every clip to ``hz`` and run FK on every frame.
+
+        Raises:
+            InvalidInput: No clip, or a clip shorter than 1 s.
+        """
+        if not trajectories:
+            raise InvalidInput("references", "no reference trajectories")
+        motions = [ReferenceMotion.from_trajectory(t, hz) for t in trajectories]
+        for i, m in enumerate(motions):
+            if m.num_frames < int(hz):
+                raise InvalidInput(f"references.{i}", f"clip has {m.num_frames} frames at {hz} Hz (< 1 s)")
+        model = load_model("mjx", scene=True)
+        data = mujoco.MjData(model)
+        jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in JOINT_NAMES]
+        qadr = model.jnt_qposadr[jids]
+        bodies = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in KEY_BODIES]
+        sites = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, s) for s in HANDS]
+        key_pos, hand_pos = [], []
+        for m in motions:
+            kp = np.empty((m.num_frames, len(bodies), 3))
+            hp = np.empty((m.num_frames, 2, 3))
+            for f in range(m.num_frames):
+                data.qpos[:3], data.qpos[3:7], data.qpos[qadr] = m.root_pos[f], m.root_quat[f], m.joint_pos[f]
+                mujoco.mj_kinematics(model, data)
+                kp[f], hp[f] = data.xpos[bodies], data.site_xpos[sites]
+            key_pos.append(kp)
+            hand_pos.append(hp)
+        lens = np.array([m.num_frames for m in motions])
+
+        def cat(arrays: Sequence[np.ndarray]) -> np.ndarray:
+            return np.ascontiguousarray(np.concatenate(arrays, axis=0))
+
+        obj = [
+            m.object_pose if m.object_pose is not None else np.full((m.num_frames, 7), np.nan)
+            for m in motions
+        ]
+        return cls(
+            hz=float(hz),
+            motions=tuple(motions),
+            tasks=tuple(_task_of(t) for t in trajectories),
+            clip_start=np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64),
+            clip_len=lens.astype(np.int64),
+            joint_pos=cat([m.joint_pos for m in motions]),
+            joint_vel=cat([np.gradient(m.joint_pos, 1.0 / hz, axis=0) for m in motions]),
+            root_pos=cat([m.root_pos for m in motions]),
+            root_quat=cat([m.root_quat for m in motions]),
+            root_lin_vel_w=cat([np.gradient(m.root_pos, 1.0 / hz, axis=0) for m in motions]),
+            root_ang_vel_b=cat([m.root[:, 7:10] for m in motions]),
+            root_features=cat([m.root for m in motions]),
+            hand_state=cat([m.hand_state for m in motions]),
+            key_pos=cat(key_pos),
+            hand_pos=cat(hand_pos),
+            object_pose=cat(obj),
+        )
+
+
+class AdaptivePhaseSampler:
+    """Episode starts from failure-weighted bins of ``bin_s`` seconds (BeyondMimic).
+
+    ``p(bin) = (1 − uniform) · fail_ema / Σ fail_ema + uniform / n_bins``; a bin's failure EMA
+    moves towards 1 when an episode that started in it terminates early, towards 0 otherwise.
+    """
+
+    def __init__(
+        self, bank: ReferenceBank, bin_s: float = 1.0, uniform: float = 0.3, ema: float = 0.1, seed: int = 0
+    ) -> None:
+        """Split every clip of ``bank`` into bins (not the last half bin: it ends an episode at once)."""
+        self.bank = bank
+        frames = max(1, round(bin_s * bank.hz))
+        clips, starts, stops = [], [], []
+        for c, n in enumerate(bank.clip_len):
+            usable = max(1, int(n) - frames // 2)
+            for b in range(0, usable, frames):
+                clips.append(c)
+                starts.append(b)
+                stops.append(min(b + frames, usable))
+        self.bin_clip = np.array(clips)
+        self.bin_start = np.array(starts)
+        self.bin_stop = np.array(stops)
+        self.fail = np.zeros(len(clips))
+        self.uniform, self.ema = uniform, ema
+        self.rng = np.random.default_rng(seed)
+
+    @property
+    def probabilities(self) -> np.ndarray:
+        """(n_bins,) current sampling probabilities."""
+        n = len(self.fail)
+        total = self.fail.sum()
+        adaptive = self.fail / total if total > 0 else np.full(n, 1.0 / n)
+        return (1.0 - self.uniform) * adaptive + self.uniform / n
+
+    def sample(self, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Draw ``count`` starts: (bin, clip, frame-in-clip) index arrays."""
+        bins = self.rng.choice(len(self.fail), size=count, p=self.probabilities)
+        frame = self.rng.integers(self.bin_start[bins], self.bin_stop[bins])
+        return bins, self.bin_clip[bins], frame
+
+    def update(self, bins: np.ndarray, failed: np.ndarray) -> None:
+        """Record the outcome of episodes that started in ``bins`` (failed: terminated early)."""
+        for b, f in zip(bins, failed, strict=True):  # a handful of episodes per step
+            self.fail[b] += self.ema * (float(f) - self.fail[b])

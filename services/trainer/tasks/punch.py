@@ -1,0 +1,99 @@
+"""Punch and Step & Punch: the right wrist reaches a target at t_g (paper appendix).
+
+Reward r1 (appendix "Task-specific Rewards"): ``‖p_target − p_wrist‖ ≤ λ`` with λ = 0.05 m,
+counted within ``window_s`` of t_g; a dense kernel ``exp(−d²/σ²)`` in the same window shapes it.
+The target is a non-colliding marker (the prior's template: ``services/prior/tasks/punch.py``).
+Without a task instance (a clip not generated for the task) the interaction point is the
+reference's own: the right wrist where it reaches furthest ahead of the pelvis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from protos.tasks import SceneObject, TaskInstance
+from services.trainer.mdp.view import StepView
+from services.trainer.scene import KEY_BODIES
+from services.trainer.tasks.base import EpisodeTask, TaskConfig, goal_frame_of
+
+__all__ = ["PunchTask", "StepPunchTask"]
+
+_WRIST = KEY_BODIES.index("right_wrist_yaw_link")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PunchTask(TaskConfig):
+    """Punch config."""
+
+    name: str = "punch"
+    reach_m: float = 0.05
+    """λ of the appendix: success radius around the target, m."""
+    shaping_sigma_m: float = 0.1
+    """σ of the dense reach kernel, m."""
+    shaping_weight: float = 1.0
+    """Weight of the dense kernel relative to the indicator (``task_weight`` scales both)."""
+    target_size_m: float = 0.08
+    """Edge of the marker (the prior's template)."""
+    hz: float = 50.0
+
+    def objects(self) -> tuple[SceneObject, ...]:
+        """The target marker (mocap, no collisions)."""
+        s = self.target_size_m
+        return (
+            SceneObject(name="target", role="target", size=(s, s, s), pos=(0.5, 0.0, 1.0), collides=False),
+        )
+
+    def episode(
+        self,
+        instance: TaskInstance | None,
+        hand_pos: np.ndarray,
+        key_pos: np.ndarray,
+        rng: np.random.Generator,
+    ) -> EpisodeTask:
+        """Target and t_g from the instance, else from the reference's furthest right-wrist reach."""
+        target, frame = None, None
+        if instance is not None and instance.task == self.name:
+            goals = instance.targets_of("right_wrist")
+            frame = goal_frame_of(instance, self.hz)
+            if goals and frame is not None:
+                target = np.asarray(goals[0].xyz[0], dtype=np.float64)
+        if target is None or frame is None:
+            wrist = key_pos[:, _WRIST]
+            pelvis = key_pos[:, 0]
+            lo, hi = min(int(self.hz), len(wrist) - 1), max(int(self.hz), len(wrist) - int(self.hz // 2))
+            ahead = wrist[lo:hi, 0] - pelvis[lo:hi, 0]
+            frame = lo + int(np.argmax(ahead))
+            target = wrist[frame].copy()
+        target = target + rng.uniform(-1, 1, 3) * self.domain.object_pos_m
+        pose = np.r_[target, 1.0, 0.0, 0.0, 0.0]
+        return EpisodeTask({"target": pose}, target, int(frame))
+
+    def _distance(self, v: StepView) -> torch.Tensor:
+        return torch.linalg.norm(v.key_pos[:, _WRIST] - v.target_pos, dim=-1)
+
+    def task_reward(self, v: StepView) -> torch.Tensor:
+        """Indicator ``d ≤ λ`` plus the dense kernel, inside the window around t_g."""
+        d = self._distance(v)
+        r = (d <= self.reach_m).to(d.dtype) + self.shaping_weight * torch.exp(
+            -(d**2) / self.shaping_sigma_m**2
+        )
+        return r * self.in_window(v).to(d.dtype)
+
+    def success(self, v: StepView) -> torch.Tensor:
+        """The wrist is within λ of the target inside the window."""
+        return (self._distance(v) <= self.reach_m) & self.in_window(v)
+
+    def control_error(self, v: StepView) -> torch.Tensor:
+        """Wrist-to-target distance inside the window (+inf outside it)."""
+        d = self._distance(v)
+        return torch.where(self.in_window(v), d, torch.full_like(d, float("inf")))
+
+
+@dataclass(frozen=True, kw_only=True)
+class StepPunchTask(PunchTask):
+    """Step & Punch: Punch with a target a step away (the feet move; same reward)."""
+
+    name: str = "step_punch"

@@ -1,0 +1,242 @@
+"""PPO training of a task on a reference batch with rsl-rl's ``OnPolicyRunner``; resumable.
+
+A run directory holds rsl-rl's checkpoints ``model_<it>.pt`` (state dicts only; read back with
+``torch.load(weights_only=True)``), its TensorBoard events, ``progress.jsonl`` (one line per
+iteration: env steps, mean reward, success ratio, control error) and, at the end, the exported
+policy in ``policy/`` (``services.trainer.export``). Calling :func:`train` again on the same
+directory resumes from the newest checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from protos.errors import InvalidInput
+from services.trainer.env import EnvConfig, G1TrackingEnv
+from services.trainer.references import ReferenceBank
+from services.trainer.tasks.base import TaskConfig
+
+__all__ = [
+    "ActorCriticConfig",
+    "PPOConfig",
+    "Progress",
+    "RunnerConfig",
+    "TrainCancelled",
+    "latest_checkpoint",
+    "train",
+]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PPOConfig:
+    """rsl-rl ``PPO`` arguments (BeyondMimic / mjlab G1 tracking values)."""
+
+    num_learning_epochs: int = 5
+    num_mini_batches: int = 4
+    clip_param: float = 0.2
+    gamma: float = 0.99
+    lam: float = 0.95
+    value_loss_coef: float = 1.0
+    entropy_coef: float = 0.005
+    learning_rate: float = 1e-3
+    max_grad_norm: float = 1.0
+    use_clipped_value_loss: bool = True
+    schedule: str = "adaptive"
+    desired_kl: float = 0.01
+
+
+@dataclass(frozen=True, kw_only=True)
+class ActorCriticConfig:
+    """The actor and critic MLPs (``rsl_rl.models.MLPModel``)."""
+
+    actor_hidden_dims: tuple[int, ...] = (512, 256, 128)
+    critic_hidden_dims: tuple[int, ...] = (512, 256, 128)
+    activation: str = "elu"
+    init_noise_std: float = 1.0
+    obs_normalization: bool = True
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunnerConfig:
+    """``OnPolicyRunner`` settings."""
+
+    num_steps_per_env: int = 24
+    save_interval: int = 50
+    seed: int = 0
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    model: ActorCriticConfig = field(default_factory=ActorCriticConfig)
+
+    def to_rsl_rl(self) -> dict[str, Any]:
+        """The train_cfg dict ``OnPolicyRunner`` takes."""
+        m = self.model
+
+        def net(dims: tuple[int, ...], dist: bool) -> dict[str, Any]:
+            cfg: dict[str, Any] = {
+                "class_name": "MLPModel",
+                "hidden_dims": list(dims),
+                "activation": m.activation,
+                "obs_normalization": m.obs_normalization,
+            }
+            if dist:
+                cfg["distribution_cfg"] = {"class_name": "GaussianDistribution", "init_std": m.init_noise_std}
+            return cfg
+
+        return {
+            "num_steps_per_env": self.num_steps_per_env,
+            "save_interval": self.save_interval,
+            "seed": self.seed,
+            "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
+            "algorithm": {"class_name": "PPO", **asdict(self.ppo)},
+            "actor": net(m.actor_hidden_dims, True),
+            "critic": net(m.critic_hidden_dims, False),
+            "logger": "tensorboard",
+        }
+
+
+@dataclass(frozen=True)
+class Progress:
+    """One iteration's summary (a ``progress.jsonl`` line).
+
+    Attributes:
+        iteration: rsl-rl iteration index (0-based, continues across resumes).
+        env_steps: Environment steps so far in this process's run plus the resumed ones.
+        mean_reward: Mean per-step reward of the iteration's rollouts.
+        episodes: Episodes finished in the iteration.
+        success_ratio: Successes / eligible episodes (None without an eligible one).
+        control_error_m: Mean control error of eligible episodes, m (None without one).
+        iteration_s: Wall-clock of the iteration, s.
+    """
+
+    iteration: int
+    env_steps: int
+    mean_reward: float
+    episodes: int
+    success_ratio: float | None
+    control_error_m: float | None
+    iteration_s: float
+
+
+class TrainCancelled(Exception):
+    """Raised by a progress callback to stop training (the checkpoint of the iteration is kept)."""
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The newest ``model_<it>.pt`` in ``run_dir`` (None when there is none)."""
+    best: tuple[int, Path] | None = None
+    for p in run_dir.glob("model_*.pt"):
+        m = re.fullmatch(r"model_(\d+)\.pt", p.name)
+        if m and (best is None or int(m.group(1)) > best[0]):
+            best = (int(m.group(1)), p)
+    return None if best is None else best[1]
+
+
+def train(
+    task: TaskConfig,
+    bank: ReferenceBank,
+    run_dir: Path,
+    iterations: int,
+    num_envs: int,
+    env_cfg: EnvConfig | None = None,
+    runner_cfg: RunnerConfig | None = None,
+    on_progress: Callable[[Progress], None] | None = None,
+) -> Any:
+    """Train (or resume) until ``iterations`` iterations are done; returns the ``OnPolicyRunner``.
+
+    Args:
+        task: Task config.
+        bank: Reference batch.
+        run_dir: Run directory (checkpoints, TensorBoard, progress.jsonl); resumed if it has a checkpoint.
+        iterations: Total iterations of the run (> 0); a resumed run does only the rest.
+        num_envs: Parallel environments (> 0).
+        env_cfg: Simulation settings.
+        runner_cfg: PPO / runner settings.
+        on_progress: Called after every iteration; may raise :class:`TrainCancelled`.
+
+    Raises:
+        InvalidInput: Non-positive ``iterations`` or ``num_envs``.
+    """
+    from rsl_rl.runners import OnPolicyRunner
+
+    if iterations <= 0:
+        raise InvalidInput("iterations", f"must be > 0, got {iterations}")
+    if num_envs <= 0:
+        raise InvalidInput("num_envs", f"must be > 0, got {num_envs}")
+    runner_cfg = runner_cfg or RunnerConfig()
+    torch.manual_seed(runner_cfg.seed)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    env = G1TrackingEnv(task, bank, num_envs, env_cfg, seed=runner_cfg.seed)
+    runner = OnPolicyRunner(env, runner_cfg.to_rsl_rl(), log_dir=str(run_dir), device="cpu")
+    resumed_steps = 0
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is not None:
+        saved = torch.load(ckpt, weights_only=True, map_location="cpu")
+        runner.alg.load(saved, None, strict=True)
+        runner.current_learning_iteration = int(saved["iter"]) + 1
+        resumed_steps = _last_env_steps(run_dir / "progress.jsonl")
+        logger.info("resumed %s at iteration %d", ckpt, runner.current_learning_iteration)
+    per_iteration = runner_cfg.num_steps_per_env * num_envs
+    state = {"steps": resumed_steps, "t": time.perf_counter(), "reward": 0.0, "n": 0}
+    original_log = runner.logger.log
+    original_step = runner.logger.process_env_step
+
+    def process_env_step(rewards: torch.Tensor, dones: torch.Tensor, extras: dict, *args: Any) -> None:
+        state["reward"] += float(rewards.mean())
+        state["n"] += 1
+        original_step(rewards, dones, extras, *args)
+
+    def log(**kwargs: Any) -> None:
+        original_log(**kwargs)
+        st = env.stats
+        now = time.perf_counter()
+        state["steps"] += per_iteration
+        progress = Progress(
+            iteration=int(kwargs["it"]),
+            env_steps=int(state["steps"]),
+            mean_reward=state["reward"] / max(1, state["n"]),
+            episodes=st["episodes"],
+            success_ratio=st["successes"] / st["eligible"] if st["eligible"] else None,
+            control_error_m=st["error_sum"] / st["errors"] if st["errors"] else None,
+            iteration_s=now - state["t"],
+        )
+        state.update(t=now, reward=0.0, n=0)
+        env.stats = {"episodes": 0, "eligible": 0, "successes": 0, "error_sum": 0.0, "errors": 0}
+        with (run_dir / "progress.jsonl").open("a") as f:
+            f.write(json.dumps(asdict(progress)) + "\n")
+        if runner.logger.writer is not None and progress.success_ratio is not None:
+            runner.logger.writer.add_scalar(
+                "Task/success_vs_env_steps", progress.success_ratio, progress.env_steps
+            )
+        if on_progress is not None:
+            on_progress(progress)
+
+    runner.logger.log = log  # type: ignore[method-assign]
+    runner.logger.process_env_step = process_env_step  # type: ignore[method-assign]
+    remaining = iterations - runner.current_learning_iteration
+    try:
+        if remaining > 0:
+            runner.learn(remaining)
+    except TrainCancelled:
+        if runner.logger.writer is not None:
+            runner.save(str(run_dir / f"model_{runner.current_learning_iteration}.pt"))
+        raise
+    finally:
+        env.close()
+    return runner
+
+
+def _last_env_steps(path: Path) -> int:
+    if not path.is_file():
+        return 0
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    return int(json.loads(lines[-1])["env_steps"]) if lines else 0
