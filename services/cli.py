@@ -17,6 +17,7 @@ CLI_MODULES: tuple[str, ...] = (
     "services.retarget.cli",
     "services.robot_gateway.cli",
     "services.prior.cli",
+    "services.trainer.cli",
 )
 """Modules whose ``register(subparsers)`` adds commands; each imports lightly (no torch/JAX)."""
 

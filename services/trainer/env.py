@@ -159,6 +159,10 @@ class G1TrackingEnv(VecEnv):
         self.push_timer = np.zeros(n)
         self.success = np.zeros(n, dtype=bool)
         self.min_error = np.full(n, np.inf)
+        self.episodes_done = np.zeros(n, dtype=np.int64)
+        """Finished episodes per env."""
+        self.first_outcome = np.full((n, 3), np.nan)
+        """Per env, its first episode's (success, control error m, terminated early) (evaluation)."""
         self.stats = {"episodes": 0, "eligible": 0, "successes": 0, "error_sum": 0.0, "errors": 0}
         """Running counts over finished episodes (the trainer reads and clears them per iteration)."""
         self._reset(np.arange(n))
@@ -321,6 +325,12 @@ class G1TrackingEnv(VecEnv):
             self.sampler.update(self.start_bin[ids], failed)
         # only episodes that started before the window opened say whether the task was achieved
         eligible = self.start_frame[ids] < self.goal_frame[ids] - round(self.task.window_s * self.hz)
+        first = ids[self.episodes_done[ids] == 0]
+        if first.size:
+            self.first_outcome[first, 0] = self.success[first]
+            self.first_outcome[first, 1] = self.min_error[first]
+            self.first_outcome[first, 2] = failed[self.episodes_done[ids] == 0]
+        self.episodes_done[ids] += 1
         st = self.stats
         st["episodes"] += int(ids.size)
         st["eligible"] += int(eligible.sum())

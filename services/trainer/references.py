@@ -24,6 +24,7 @@ from protos.errors import InvalidInput
 from protos.reference_motion import ReferenceMotion
 from protos.tasks import TaskInstance
 from protos.trajectory import RobotTrajectory
+from protos.trajectory_formats import from_mjlab_npz
 from services.trainer.scene import HANDS, KEY_BODIES
 
 __all__ = ["AdaptivePhaseSampler", "ReferenceBank", "load_trajectories"]
@@ -45,7 +46,18 @@ def load_trajectories(path: Path) -> list[RobotTrajectory]:
         raise InvalidInput("references", f"{path} does not exist")
     if not files:
         raise InvalidInput("references", f"{path} holds no .npz RobotTrajectory files")
-    return [RobotTrajectory.load(f) for f in files]
+    return [_load_any(f) for f in files]
+
+
+def _load_any(path: Path) -> RobotTrajectory:
+    """A RobotTrajectory file, or an mjlab / holosoma whole-body-tracking ``.npz`` (G1-native clips)."""
+    try:
+        return RobotTrajectory.load(path)
+    except InvalidInput as exc:
+        try:
+            return from_mjlab_npz(path)
+        except InvalidInput:
+            raise exc from None
 
 
 def _task_of(traj: RobotTrajectory) -> TaskInstance | None:

@@ -1,0 +1,130 @@
+"""``dreamctl bench trainer``: our env's steps/s vs raw ``mj_step`` on the same model, and one PPO iteration.
+
+For every (N envs, threads): our :class:`~services.trainer.env.G1TrackingEnv` stepped with a
+random policy (rewards, observations, resets, randomisation included), then the reference: the
+same compiled model and decimation, N ``MjData`` started from the env's states, stepped with
+``mujoco.mj_step(model, data, nstep=decimation)`` under the same targets — in a Python loop on
+one thread, or split over a thread pool of ``threads`` workers (``mj_step`` releases the GIL).
+Both count environment (policy) steps per second. Last, the wall-clock of one PPO iteration
+(rsl-rl, 24 steps per env) at the largest configuration. The last printed line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import torch
+
+from protos.policy import CONTROL_HZ
+from services.trainer.env import STATE_SPEC, EnvConfig, G1TrackingEnv
+from services.trainer.references import ReferenceBank, load_trajectories
+from services.trainer.tasks import make_task
+
+__all__ = ["bench_trainer"]
+
+logger = logging.getLogger(__name__)
+
+
+def _default_references() -> Path:
+    from services.common.demo_data import demo_dir
+
+    return demo_dir() / "g1" / "whole_body_tracking" / "sub3_largebox_003_mj.npz"
+
+
+def _ours(env: G1TrackingEnv, seconds: float, rng: np.random.Generator) -> float:
+    n, steps = env.num_envs, 0
+    actions = torch.from_numpy(rng.normal(0.0, 0.3, (n, env.num_actions)).astype(np.float32))
+    env.step(actions)  # warm-up
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        env.step(actions)
+        steps += 1
+    return steps * n / (time.perf_counter() - start)
+
+
+def _raw(env: G1TrackingEnv, threads: int, seconds: float) -> float:
+    model, n, dec = env.scene.model, env.num_envs, env.env_cfg.decimation
+    datas = []
+    for i in range(n):
+        d = mujoco.MjData(model)
+        mujoco.mj_setState(model, d, env.state[i], STATE_SPEC)
+        d.ctrl[:] = env.control[i, : model.nu]
+        datas.append(d)
+    chunks = [datas[k::threads] for k in range(threads)]
+
+    def run(chunk: list[mujoco.MjData]) -> None:
+        for d in chunk:
+            mujoco.mj_step(model, d, nstep=dec)
+
+    steps = 0
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        start = time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            if threads == 1:
+                run(datas)
+            else:
+                list(pool.map(run, chunks))
+            steps += 1
+        elapsed = time.perf_counter() - start
+    return steps * n / elapsed
+
+
+def _ppo_iteration_s(bank: ReferenceBank, num_envs: int, threads: int) -> float:
+    import tempfile
+
+    from services.trainer.train import RunnerConfig, train
+
+    with tempfile.TemporaryDirectory() as tmp:
+        times: list[float] = []
+        cfg = RunnerConfig(num_steps_per_env=24, save_interval=10_000)
+        train(
+            make_task("punch"),
+            bank,
+            Path(tmp),
+            iterations=2,
+            num_envs=num_envs,
+            env_cfg=EnvConfig(threads=threads),
+            runner_cfg=cfg,
+            on_progress=lambda p: times.append(p.iteration_s),
+        )
+    return times[-1]  # the second: no first-call warm-up
+
+
+def bench_trainer(
+    envs: list[int], threads: list[int], seconds: float = 2.0, references: Path | None = None
+) -> dict[str, object]:
+    """Print one line per configuration and a final JSON line; returns that JSON object."""
+    torch.set_num_threads(1)
+    bank = ReferenceBank.from_trajectories(load_trajectories(references or _default_references()), CONTROL_HZ)
+    rng = np.random.default_rng(0)
+    cpu = platform.processor() or platform.machine()
+    print(f"machine: {cpu}, {os.cpu_count()} CPUs, mujoco {mujoco.__version__}")
+    print(f"{'envs':>6} {'threads':>7} {'ours steps/s':>13} {'raw steps/s':>12} {'ratio':>6}")
+    last: dict[str, object] = {}
+    for n in envs:
+        for th in threads:
+            env = G1TrackingEnv(make_task("punch"), bank, n, EnvConfig(threads=th), seed=0)
+            try:
+                ours = _ours(env, seconds, rng)
+                raw = _raw(env, th, seconds)
+            finally:
+                env.close()
+            print(f"{n:>6} {th:>7} {ours:>13.0f} {raw:>12.0f} {ours / raw:>6.2f}")
+            last = {
+                "envs": n,
+                "threads": th,
+                "ours_steps_per_s": round(ours, 1),
+                "raw_steps_per_s": round(raw, 1),
+            }
+            last["ratio"] = round(ours / raw, 3)
+    last["ppo_iter_s"] = round(_ppo_iteration_s(bank, int(last["envs"]), int(last["threads"])), 3)  # type: ignore[call-overload]
+    print(json.dumps(last))
+    return last

@@ -1,0 +1,161 @@
+"""``dreamctl trainer train|eval|worker``, ``dreamctl serve trainer`` and ``dreamctl bench trainer``.
+
+Imports lightly: torch, MuJoCo and rsl-rl load inside the command functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+from protos.errors import InvalidInput
+from services.common.cli_groups import add_serve_arguments, run_app, subgroup
+
+__all__ = ["SERVE_PORT", "register"]
+
+SERVE_PORT = 8104
+"""Default port of ``dreamctl serve trainer``."""
+
+logger = logging.getLogger(__name__)
+
+
+def _positive(name: str, value: int) -> int:
+    if value <= 0:
+        raise InvalidInput(name, f"must be > 0, got {value}")
+    return value
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``trainer`` command group, ``serve trainer`` and ``bench trainer``."""
+    p = sub.add_parser("trainer", help="RL training of G1 skills in MuJoCo (rsl-rl PPO)")
+    tsub = p.add_subparsers(dest="trainer_command", metavar="SUBCOMMAND", required=True)
+
+    tr = tsub.add_parser("train", help="train (or resume) a task policy on a reference batch, locally")
+    tr.add_argument("--task", required=True, help="task name (punch, step_punch, pick, deep_squat, ...)")
+    tr.add_argument("--references", type=Path, required=True, help="directory of RobotTrajectory .npz files")
+    tr.add_argument("--iterations", type=int, required=True, help="total PPO iterations of the run")
+    tr.add_argument("--num-envs", type=int, default=512, help="parallel environments (default 512)")
+    tr.add_argument("--out", type=Path, required=True, help="run directory (resumed if it has checkpoints)")
+    tr.add_argument("--threads", type=int, default=2, help="physics threads (default 2)")
+    tr.add_argument("--steps-per-env", type=int, default=24, help="rollout length per iteration (default 24)")
+    tr.add_argument(
+        "--save-interval", type=int, default=50, help="checkpoint every N iterations (default 50)"
+    )
+    tr.add_argument("--seed", type=int, default=0)
+    tr.set_defaults(func=_train)
+
+    ev = tsub.add_parser("eval", help="success ratio + control error over randomised envs (JSON + table)")
+    ev.add_argument("--policy", type=Path, required=True, help="exported policy directory")
+    ev.add_argument("--task", required=True, help="task name")
+    ev.add_argument("--references", type=Path, required=True, help="directory of RobotTrajectory .npz files")
+    ev.add_argument("--num-envs", type=int, default=100, help="environments = episodes (default 100)")
+    ev.add_argument("--threads", type=int, default=2)
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--out", type=Path, default=None, help="write the JSON result here too")
+    ev.set_defaults(func=_eval)
+
+    wk = tsub.add_parser("worker", help="run training jobs from the train stream until stopped")
+    wk.add_argument("--threads", type=int, default=None, help="physics threads per job (default: settings)")
+    wk.set_defaults(func=_worker)
+
+    bench = subgroup(sub, "bench", "side-by-side benchmarks against named references")
+    bp = bench.add_parser("trainer", help="our env vs raw mj_step (N=1,64,512 x 1,2 threads), PPO iteration")
+    bp.add_argument("--envs", type=int, nargs="+", default=[1, 64, 512])
+    bp.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    bp.add_argument("--seconds", type=float, default=2.0, help="measuring time per configuration")
+    bp.add_argument(
+        "--references", type=Path, default=None, help="reference clips (default: the demo G1 clip)"
+    )
+    bp.set_defaults(func=_bench)
+
+    serve = subgroup(sub, "serve", "run a service's HTTP API")
+    sp = serve.add_parser("trainer", help="the trainer API (training jobs)")
+    add_serve_arguments(sp, default_port=SERVE_PORT)
+    sp.set_defaults(func=_serve)
+
+
+def _bank(path: Path):  # type: ignore[no-untyped-def]
+    from protos.policy import CONTROL_HZ
+    from services.trainer.references import ReferenceBank, load_trajectories
+
+    return ReferenceBank.from_trajectories(load_trajectories(path), CONTROL_HZ)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from services.trainer.tasks import make_task
+
+    task = make_task(args.task)
+    iterations = _positive("iterations", args.iterations)
+    num_envs = _positive("num_envs", args.num_envs)
+    bank = _bank(args.references)
+    import torch
+
+    from services.trainer.env import EnvConfig
+    from services.trainer.export import export_policy
+    from services.trainer.train import Progress, RunnerConfig, train
+
+    torch.set_num_threads(1)
+    env_cfg = EnvConfig(threads=_positive("threads", args.threads))
+    runner_cfg = RunnerConfig(
+        num_steps_per_env=_positive("steps_per_env", args.steps_per_env),
+        save_interval=_positive("save_interval", args.save_interval),
+        seed=args.seed,
+    )
+
+    def report(p: Progress) -> None:
+        ok = "–" if p.success_ratio is None else f"{p.success_ratio:.2f}"
+        logger.info(
+            "iteration %d  env steps %d  reward %.3f  success %s", p.iteration, p.env_steps, p.mean_reward, ok
+        )
+
+    runner = train(task, bank, args.out, iterations, num_envs, env_cfg, runner_cfg, on_progress=report)
+    meta = {"iterations": iterations, "num_envs": num_envs, "references": str(args.references)}
+    paths = export_policy(
+        runner.alg.get_policy(), task.name, env_cfg, bank.motions[0], args.out / "policy", meta
+    )
+    print(json.dumps({"run": str(args.out), "policy": {k: str(v) for k, v in paths.items()}}))
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from services.trainer.tasks import make_task
+
+    task = make_task(args.task)
+    num_envs = _positive("num_envs", args.num_envs)
+    if not args.policy.is_dir():
+        raise InvalidInput("policy", f"{args.policy} is not a policy directory")
+    bank = _bank(args.references)
+    import torch
+
+    from services.trainer.env import EnvConfig
+    from services.trainer.evaluate import evaluate_policy, format_table
+
+    torch.set_num_threads(1)
+    cfg = EnvConfig(threads=_positive("threads", args.threads))
+    result = evaluate_policy(args.policy, task, bank, num_envs, args.seed, cfg)
+    print(format_table([result]))
+    line = json.dumps(result.to_json())
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(line + "\n")
+    print(line)
+    return 0
+
+
+def _worker(args: argparse.Namespace) -> int:
+    from services.trainer.worker import run_worker
+
+    return run_worker(threads=args.threads)
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from services.trainer.bench import bench_trainer
+
+    bench_trainer(args.envs, args.threads, args.seconds, args.references)
+    return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    return run_app("services.trainer.app:create_app", args)
