@@ -4,6 +4,14 @@ from __future__ import annotations
 
 from protos.errors import InvalidInput
 from services.trainer.tasks.base import TaskConfig
+from services.trainer.tasks.manipulation import (
+    BimanualPickTask,
+    DeepSquatTask,
+    DrawerOpenTask,
+    PickTask,
+    PourTask,
+    VerticalWipeTask,
+)
 from services.trainer.tasks.punch import PunchTask, StepPunchTask
 
 __all__ = ["TASKS", "make_task"]
@@ -12,6 +20,12 @@ TASKS: dict[str, type[TaskConfig]] = {
     "none": TaskConfig,
     "punch": PunchTask,
     "step_punch": StepPunchTask,
+    "pick": PickTask,
+    "pour": PourTask,
+    "bimanual_pick": BimanualPickTask,
+    "drawer_open": DrawerOpenTask,
+    "vertical_wipe": VerticalWipeTask,
+    "deep_squat": DeepSquatTask,
 }
 """Task config classes by name."""
 

@@ -1,0 +1,109 @@
+"""The env: rsl-rl VecEnv contract, observations identical to the gateway's, hand welds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from rsl_rl.env import VecEnv
+
+from protos.embodiment import g1
+from protos.errors import InvalidInput
+from protos.robot import StateMsg
+from services.robot_gateway.observations import ObservationBuilder
+from services.trainer.env import EnvConfig, G1TrackingEnv
+from services.trainer.export import policy_metadata
+from services.trainer.references import ReferenceBank
+from services.trainer.tasks import TASKS, make_task
+
+
+def test_vecenv_contract(bank: ReferenceBank) -> None:
+    env = G1TrackingEnv(make_task("punch"), bank, 4, EnvConfig())
+    try:
+        assert isinstance(env, VecEnv) and env.num_actions == 29
+        obs = env.get_observations()
+        assert set(obs.keys()) == {"policy", "critic"} and obs["policy"].shape == (4, 225)
+        obs, rew, done, extras = env.step(torch.zeros(4, 29))
+        assert rew.shape == (4,) and done.shape == (4,) and done.dtype == torch.bool
+        assert extras["time_outs"].shape == (4,)
+        assert all(k.startswith("/") for k in extras["log"])
+        assert torch.isfinite(obs["policy"]).all() and torch.isfinite(rew).all()
+    finally:
+        env.close()
+
+
+def test_every_task_steps(bank: ReferenceBank) -> None:
+    for name in TASKS:
+        env = G1TrackingEnv(make_task(name), bank, 2, EnvConfig())
+        try:
+            for _ in range(3):
+                _, rew, _, _ = env.step(torch.zeros(2, 29))
+            assert torch.isfinite(rew).all(), name
+        finally:
+            env.close()
+    with pytest.raises(InvalidInput, match="task"):
+        make_task("juggle")
+
+
+def test_observation_is_the_gateways(bank: ReferenceBank) -> None:
+    """The env's noiseless policy observation equals the gateway's builder on the same state."""
+    env = G1TrackingEnv(make_task("punch"), bank, 3, EnvConfig(randomize=False))
+    try:
+        env.step(torch.randn(3, 29) * 0.3)
+        obs = env.get_observations()["policy"].numpy()
+        src = env.sources(noise=False)
+        meta = policy_metadata("punch", env.env_cfg)
+        for i in range(3):
+            clip = bank.motions[int(env.clip[i])]
+            builder = ObservationBuilder(meta, clip)
+            builder.frame = int(env.frame[i])
+            state = StateMsg(
+                q=src.q[i],
+                dq=src.dq[i],
+                imu_quat=src.imu_quat[i],
+                gyro=src.gyro[i],
+                hand_state=src.hand_state[i],
+                object_pose=src.object_pose[i],
+            )
+            np.testing.assert_allclose(builder.build(state, src.last_action[i]), obs[i], rtol=1e-5, atol=1e-5)
+    finally:
+        env.close()
+
+
+def test_closed_hand_near_object_attaches_and_open_releases(bank: ReferenceBank) -> None:
+    env = G1TrackingEnv(make_task("pick"), bank, 1, EnvConfig(randomize=False))
+    try:
+        act = torch.zeros(1, 29)
+        env.step(act)
+        sc = env.scene
+        cube = env._qpos0 + sc.free_qpos_of["cube"]
+        hand = env.sensors[0, sc.hand_pos[1]]
+        env.state[0, cube : cube + 3] = hand  # put the cube in the right hand
+        act[0, 28] = 1.0  # close the right hand
+        for _ in range(6):
+            env.step(act)
+        assert env.attached[0, 1] >= 0
+        offset = env.sensors[0, sc.hand_pos[1]] - env.state[0, cube : cube + 3]
+        for _ in range(10):
+            env.step(act)
+        moved = env.sensors[0, sc.hand_pos[1]] - env.state[0, cube : cube + 3]
+        assert env.episodes_done[0] == 0 and env.attached[0, 1] >= 0
+        # welded: the cube keeps its distance to the hand (sensors lag one physics step)
+        assert abs(np.linalg.norm(moved) - np.linalg.norm(offset)) < 0.01
+        act[0, 28] = -1.0
+        for _ in range(6):
+            env.step(act)
+        assert env.attached[0, 1] == -1
+    finally:
+        env.close()
+
+
+def test_pd_gains_are_the_embodiments(bank: ReferenceBank) -> None:
+    env = G1TrackingEnv(make_task("none"), bank, 1, EnvConfig())
+    try:
+        m = env.scene.model
+        np.testing.assert_allclose(m.actuator_gainprm[env.scene.actuator, 0], g1().kp)
+        np.testing.assert_allclose(-m.actuator_biasprm[env.scene.actuator, 2], g1().kd)
+        assert env.env_cfg.decimation == 4
+    finally:
+        env.close()
