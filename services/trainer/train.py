@@ -183,7 +183,7 @@ def train(
         saved = torch.load(ckpt, weights_only=True, map_location="cpu")
         runner.alg.load(saved, None, strict=True)
         runner.current_learning_iteration = int(saved["iter"]) + 1
-        resumed_steps = _last_env_steps(run_dir / "progress.jsonl")
+        resumed_steps = _truncate_progress(run_dir / "progress.jsonl", runner.current_learning_iteration)
         logger.info("resumed %s at iteration %d", ckpt, runner.current_learning_iteration)
     per_iteration = runner_cfg.num_steps_per_env * num_envs
     state = {"steps": resumed_steps, "t": time.perf_counter(), "reward": 0.0, "n": 0}
@@ -235,8 +235,11 @@ def train(
     return runner
 
 
-def _last_env_steps(path: Path) -> int:
+def _truncate_progress(path: Path, next_iteration: int) -> int:
+    """Drop progress lines of iterations after the checkpoint (a killed attempt's); returns env steps."""
     if not path.is_file():
         return 0
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
-    return int(json.loads(lines[-1])["env_steps"]) if lines else 0
+    kept = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+    kept = [p for p in kept if int(p["iteration"]) < next_iteration]
+    path.write_text("".join(json.dumps(p) + "\n" for p in kept))
+    return int(kept[-1]["env_steps"]) if kept else 0

@@ -1,0 +1,115 @@
+"""HTTP routes of the trainer service: training jobs (``/v1/jobs``). Routes only.
+
+``POST /v1/jobs`` queues a job on the ``train`` stream, ``GET /v1/jobs/{id}`` reports it (iteration,
+reward, success), ``GET /v1/jobs/{id}/policy`` downloads the exported policy (zip), ``DELETE
+/v1/jobs/{id}`` cancels it. Workers (``dreamctl trainer worker``) train.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Annotated
+
+import redis
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request, Response
+
+from protos.api import ErrorBody
+from protos.api_trainer import TrainJobRequest, TrainJobStatus
+from services.common.app import create_app as create_service_app
+from services.common.app import settings_dependency
+from services.common.artifacts import ArtifactStore, validate_artifact_id
+from services.common.redis_server import connect
+from services.common.settings import load_settings
+from services.trainer.config import TrainerSettings
+from services.trainer.jobs import TrainJobs
+
+__all__ = ["create_app", "router"]
+
+_lock = threading.Lock()
+
+SettingsDep = Annotated[TrainerSettings, Depends(settings_dependency(TrainerSettings))]
+
+
+def get_jobs(request: Request, settings: SettingsDep) -> TrainJobs:
+    """The app's :class:`TrainJobs`, connected to Redis on first use."""
+    with _lock:
+        jobs: TrainJobs | None = getattr(request.app.state, "train_jobs", None)
+        if jobs is None:
+            client = connect(settings.redis_url, settings.home)
+            jobs = TrainJobs(settings, client, ArtifactStore.from_settings(settings))
+            request.app.state.train_jobs = jobs
+        return jobs
+
+
+JobsDep = Annotated[TrainJobs, Depends(get_jobs)]
+
+router = APIRouter(prefix="/jobs", tags=["jobs"])
+
+_NOT_FOUND = {404: {"model": ErrorBody, "description": "No such job"}}
+
+
+def _missing(job_id: str) -> HTTPException:
+    return HTTPException(
+        404, {"message": f"no training job {job_id!r}", "code": "not_found", "field": "job_id"}
+    )
+
+
+@router.post("", response_model=TrainJobStatus, status_code=202)
+def submit_job(body: TrainJobRequest, jobs: JobsDep) -> TrainJobStatus:
+    """Queue a training job (idempotent on ``job_id``)."""
+    return jobs.status(jobs.submit(body))
+
+
+@router.get("/{job_id}", response_model=TrainJobStatus, responses=_NOT_FOUND)
+def get_job(job_id: str, jobs: JobsDep) -> TrainJobStatus:
+    """Status, iteration, reward and success ratio of a job."""
+    validate_artifact_id(job_id, "job_id")
+    try:
+        return jobs.status(job_id)
+    except KeyError:
+        raise _missing(job_id) from None
+
+
+@router.get(
+    "/{job_id}/policy",
+    response_class=Response,
+    responses={200: {"content": {"application/zip": {}}}, **_NOT_FOUND, 409: {"model": ErrorBody}},
+)
+def download_policy(job_id: str, jobs: JobsDep) -> Response:
+    """The exported policy directory as a zip (policy.pt, policy.onnx, their .json, reference.npz)."""
+    validate_artifact_id(job_id, "job_id")
+    try:
+        data = jobs.policy_archive(job_id)
+    except KeyError:
+        raise _missing(job_id) from None
+    except FileNotFoundError:
+        raise HTTPException(
+            409,
+            {"message": f"job {job_id!r} has no exported policy yet", "code": "conflict", "field": "job_id"},
+        ) from None
+    headers = {"Content-Disposition": f'attachment; filename="{job_id}-policy.zip"'}
+    return Response(data, media_type="application/zip", headers=headers)
+
+
+@router.delete("/{job_id}", response_model=TrainJobStatus, responses=_NOT_FOUND)
+def cancel_job(job_id: str, jobs: JobsDep) -> TrainJobStatus:
+    """Cancel a queued or running job."""
+    validate_artifact_id(job_id, "job_id")
+    try:
+        jobs.cancel(job_id)
+        return jobs.status(job_id)
+    except KeyError:
+        raise _missing(job_id) from None
+
+
+def create_app(settings: TrainerSettings | None = None) -> FastAPI:
+    """The trainer service app (``dreamctl serve trainer``)."""
+    settings = settings or load_settings(TrainerSettings)
+    clients: list[redis.Redis] = []
+
+    def ready() -> bool:
+        if not clients:
+            clients.append(connect(settings.redis_url, settings.home))
+        return bool(clients[0].ping())
+
+    return create_service_app("trainer", settings, [router], readiness=ready)

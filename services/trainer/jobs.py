@@ -1,0 +1,135 @@
+"""Training jobs: submission, status from the queue and the run's progress, the policy archive.
+
+Job ``<id>`` trains in ``$DREAMCTL_HOME/runs/<id>/`` (checkpoints, TensorBoard, progress.jsonl)
+and exports into ``$DREAMCTL_HOME/policies/<id>/`` — the artifact id the gateway loads
+(``POST /v1/policies {"artifact_id": id}``). Same id ⇒ same paths, so a reclaimed job resumes.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import redis
+
+from protos.api_trainer import TrainJobRequest, TrainJobStatus
+from protos.errors import InvalidInput
+from protos.jobs import JobState, JobStatus
+from services.common.artifacts import ArtifactKind, ArtifactStore
+from services.common.queue import JobQueue
+from services.common.settings import resolve_data_path
+from services.trainer.config import QUEUE_KIND, TrainerSettings
+
+__all__ = ["TrainJobs"]
+
+
+class TrainJobs:
+    """The ``train`` stream and the run / policy artifacts of its jobs."""
+
+    def __init__(self, settings: TrainerSettings, client: redis.Redis, store: ArtifactStore) -> None:
+        """Bind the queue (``settings.queue_prefix``) and the artifact store."""
+        self.settings, self.store = settings, store
+        self.queue = JobQueue(
+            client,
+            QUEUE_KIND,
+            prefix=settings.queue_prefix,
+            max_attempts=settings.max_attempts,
+            claim_idle_ms=settings.claim_idle_ms,
+        )
+
+    def run_dir(self, job_id: str) -> Path:
+        """The job's run directory."""
+        return self.store.path(ArtifactKind.RUNS, job_id)
+
+    def policy_dir(self, job_id: str) -> Path:
+        """The job's exported policy directory."""
+        return self.store.path(ArtifactKind.POLICIES, job_id)
+
+    def submit(self, request: TrainJobRequest) -> str:
+        """Queue a job (idempotent on ``job_id``).
+
+        Raises:
+            InvalidInput: ``references`` outside the data roots or missing.
+        """
+        payload: dict[str, Any] = request.model_dump(exclude={"job_id"})
+        if request.references is not None:
+            path = resolve_data_path(self.settings, request.references, "references")
+            if not path.is_dir():
+                raise InvalidInput("references", f"{request.references} is not a directory")
+            payload["references"] = str(path)
+        return self.queue.submit(payload, job_id=request.job_id)
+
+    def status(self, job_id: str) -> TrainJobStatus:
+        """The job's status and latest training progress.
+
+        Raises:
+            KeyError: No such job.
+        """
+        state = self.queue.get(job_id)
+        if state is None:
+            raise KeyError(job_id)
+        last = _last_progress(self.run_dir(job_id) / "progress.jsonl")
+        done = state.status == JobStatus.SUCCEEDED and (self.policy_dir(job_id) / "policy.pt.json").is_file()
+        return TrainJobStatus(
+            id=job_id,
+            status=state.status,
+            task=str(state.payload.get("task", "")),
+            iterations=int(state.payload.get("iterations", 0)),
+            iteration=last.get("iteration"),
+            env_steps=int(last.get("env_steps", 0)),
+            mean_reward=last.get("mean_reward"),
+            success_ratio=last.get("success_ratio"),
+            progress=state.progress,
+            attempts=state.attempts,
+            message=state.message,
+            error=state.error,
+            policy_url=f"/v1/jobs/{job_id}/policy" if done else None,
+        )
+
+    def get(self, job_id: str) -> JobState | None:
+        """The raw queue state."""
+        return self.queue.get(job_id)
+
+    def cancel(self, job_id: str) -> bool:
+        """Cancel a queued or running job (the worker stops at its next iteration).
+
+        Raises:
+            KeyError: No such job.
+        """
+        if self.queue.get(job_id) is None:
+            raise KeyError(job_id)
+        return self.queue.cancel(job_id)
+
+    def policy_archive(self, job_id: str) -> bytes:
+        """A zip of the exported policy directory.
+
+        Raises:
+            KeyError: No such job.
+            FileNotFoundError: The job has no exported policy (yet).
+        """
+        if self.queue.get(job_id) is None:
+            raise KeyError(job_id)
+        directory = self.policy_dir(job_id)
+        if not (directory / "policy.pt.json").is_file():
+            raise FileNotFoundError(directory)
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+            for path in sorted(directory.iterdir()):
+                if path.is_file():
+                    zf.write(path, arcname=path.name)
+        return buf.getvalue()
+
+
+def _last_progress(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        return {}
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    if not lines:
+        return {}
+    try:
+        return dict(json.loads(lines[-1]))
+    except ValueError:
+        return {}

@@ -1,0 +1,124 @@
+"""The ``train`` job handler and the worker process that runs it (``dreamctl trainer worker``).
+
+A job pulls its reference batch (a local directory, or the prior server's batch by id, cached),
+trains in its run directory — resuming from the newest checkpoint when a previous attempt died —
+reports progress every iteration, stops at the next iteration when cancelled, and exports the
+policy into ``policies/<job id>/`` (written to a staging directory, then renamed into place).
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import signal
+import threading
+from pathlib import Path
+from typing import Any
+
+from protos.errors import InvalidInput
+from protos.jobs import JobState
+from protos.policy import CONTROL_HZ
+from services.common.artifacts import ArtifactKind, ArtifactStore
+from services.common.queue import JobContext, Worker
+from services.common.redis_server import connect
+from services.common.settings import load_settings
+from services.trainer.config import TrainerSettings
+from services.trainer.jobs import TrainJobs
+
+__all__ = ["TrainHandler", "run_worker"]
+
+logger = logging.getLogger(__name__)
+
+
+class TrainHandler:
+    """``handler(job, ctx) -> result`` for :class:`services.common.queue.Worker`."""
+
+    def __init__(self, jobs: TrainJobs, threads: int | None = None) -> None:
+        """Bind the jobs service; ``threads`` physics threads per job (default: settings)."""
+        self.jobs = jobs
+        self.threads = threads or jobs.settings.threads
+
+    def references(self, payload: dict[str, Any]) -> Path:
+        """The job's reference directory (fetching a prior batch if needed)."""
+        from services.trainer.prior_client import fetch_batch
+
+        if payload.get("references"):
+            return Path(payload["references"])
+        s = self.jobs.settings
+        cache = self.jobs.store.kind_dir(ArtifactKind.BATCHES)
+        return fetch_batch(s.prior_url, str(payload["batch_id"]), cache, s.http_timeout_s)
+
+    def __call__(self, job: JobState, ctx: JobContext) -> dict[str, Any]:
+        """Train (or resume) and export."""
+        import torch
+
+        from services.trainer.env import EnvConfig
+        from services.trainer.export import export_policy
+        from services.trainer.references import ReferenceBank, load_trajectories
+        from services.trainer.tasks import make_task
+        from services.trainer.train import Progress, RunnerConfig, TrainCancelled, train
+
+        torch.set_num_threads(1)
+        p, s = job.payload, self.jobs.settings
+        task = make_task(str(p.get("task")))
+        iterations = int(p["iterations"])
+        bank = ReferenceBank.from_trajectories(load_trajectories(self.references(p)), CONTROL_HZ)
+        env_cfg = EnvConfig(threads=self.threads)
+        runner_cfg = RunnerConfig(
+            num_steps_per_env=s.steps_per_env, save_interval=s.save_interval, seed=int(p.get("seed", 0))
+        )
+
+        def on_progress(pr: Progress) -> None:
+            ok = "–" if pr.success_ratio is None else f"{pr.success_ratio:.2f}"
+            message = f"iteration {pr.iteration + 1}/{iterations} reward {pr.mean_reward:.3f} success {ok}"
+            ctx.progress(min(1.0, (pr.iteration + 1) / iterations) * 0.99, message)
+            if ctx.cancelled():
+                raise TrainCancelled(job.id)
+
+        ctx.progress(0.0, f"training {task.name} on {bank.num_clips} clips (attempt {ctx.attempt})")
+        try:
+            runner = train(
+                task,
+                bank,
+                self.jobs.run_dir(job.id),
+                iterations,
+                int(p["num_envs"]),
+                env_cfg,
+                runner_cfg,
+                on_progress,
+            )
+        except TrainCancelled:
+            logger.info("job %s cancelled", job.id)
+            return {"cancelled": True}
+        out = self.jobs.policy_dir(job.id)
+        staging = out.with_name(f".staging-{out.name}")
+        shutil.rmtree(staging, ignore_errors=True)
+        meta = {
+            "job_id": job.id,
+            "iterations": iterations,
+            "num_envs": int(p["num_envs"]),
+            "seed": p.get("seed"),
+        }
+        export_policy(runner.alg.get_policy(), task.name, env_cfg, bank.motions[0], staging, meta)
+        shutil.rmtree(out, ignore_errors=True)
+        staging.rename(out)
+        ctx.progress(1.0, "exported")
+        return {"policy": f"{ArtifactKind.POLICIES.value}/{job.id}", "iterations": iterations}
+
+
+def run_worker(threads: int | None = None, settings: TrainerSettings | None = None) -> int:
+    """Serve the ``train`` stream until SIGTERM/SIGINT; returns the number of jobs run."""
+    settings = settings or load_settings(TrainerSettings)
+    client = connect(settings.redis_url, settings.home)
+    jobs = TrainJobs(settings, client, ArtifactStore.from_settings(settings))
+    worker = Worker(
+        jobs.queue, TrainHandler(jobs, threads), block_ms=settings.block_ms, permanent_errors=(InvalidInput,)
+    )
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda _s, _f: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+    logger.info("trainer worker on %s", jobs.queue.stream)
+    try:
+        return worker.run(stop_event=stop)
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)

@@ -1,0 +1,170 @@
+"""The trainer service end to end: HTTP API over real Redis, real worker processes, one SIGKILLed.
+
+A job submitted over HTTP runs in a ``dreamctl trainer worker`` process, reports progress, is
+killed mid-training (SIGKILL), is re-claimed by a second worker that resumes from the last
+checkpoint, and yields a policy that downloads as a zip the gateway loads.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import uuid
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from protos.embodiment import g1
+from protos.jobs import JobStatus
+from services.common.redis_server import ensure_embedded, stop_embedded
+from services.robot_gateway.policy_runner import load_policy
+from services.trainer.app import create_app
+from services.trainer.config import TrainerSettings
+
+ROOT = Path(__file__).resolve().parents[2]
+CLAIM_IDLE_MS = 1500
+DEADLINE_S = 240.0  # liveness bound only
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory: pytest.TempPathFactory, reference_dir: Path) -> Iterator[dict[str, Any]]:
+    base = tmp_path_factory.mktemp("trainer-service")
+    root = base / "data"
+    shutil.copytree(reference_dir, root / "refs")
+    home = base / "home"
+    ensure_embedded(home)
+    yield {"home": home, "root": root, "prefix": f"t{uuid.uuid4().hex[:8]}"}
+    stop_embedded(home)
+
+
+@pytest.fixture
+def client(env: dict[str, Any]) -> TestClient:
+    settings = TrainerSettings(home=env["home"], data_roots=[env["root"]], queue_prefix=env["prefix"])
+    return TestClient(create_app(settings))
+
+
+def spawn_worker(env: dict[str, Any], log: Path) -> subprocess.Popen[bytes]:
+    variables = os.environ | {
+        "DREAMCTL_HOME": str(env["home"]),
+        "DREAMCTL_DATA_ROOTS": str(env["root"]),
+        "DREAMCTL_TRAINER_QUEUE_PREFIX": env["prefix"],
+        "DREAMCTL_TRAINER_CLAIM_IDLE_MS": str(CLAIM_IDLE_MS),
+        "DREAMCTL_TRAINER_BLOCK_MS": "200",
+        "DREAMCTL_TRAINER_SAVE_INTERVAL": "5",
+        "DREAMCTL_TRAINER_STEPS_PER_ENV": "4",
+        "DREAMCTL_TRAINER_THREADS": "1",
+        "PYTHONPATH": str(ROOT),
+    }
+    variables.pop("REDIS_URL", None)
+    with log.open("wb") as out:
+        return subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "trainer", "worker"],
+            cwd=ROOT,
+            env=variables,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+
+
+def wait_for(what: str, predicate: Any, logs: list[Path]) -> Any:
+    deadline = time.monotonic() + DEADLINE_S
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    tails = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}" for p in logs if p.exists())
+    pytest.fail(f"timed out waiting for {what}\n{tails}")
+
+
+@pytest.mark.parametrize(
+    ("body", "field"),
+    [
+        ({"references": "refs"}, "body.task"),
+        ({"task": "juggle", "references": "refs"}, "body.task"),
+        ({"task": "punch"}, "body"),
+        ({"task": "punch", "references": "refs", "batch_id": "b1"}, "body"),
+        ({"task": "punch", "references": "refs", "iterations": 0}, "body.iterations"),
+        ({"task": "punch", "references": "refs", "num_envs": -1}, "body.num_envs"),
+        ({"task": "punch", "references": "/etc"}, "references"),
+        ({"task": "punch", "references": "missing"}, "references"),
+    ],
+)
+def test_bad_requests_get_4xx_naming_the_field(client: TestClient, body: dict[str, Any], field: str) -> None:
+    resp = client.post("/v1/jobs", json=body)
+    assert resp.status_code == 422, resp.text
+    assert resp.json()["error"]["field"] == field
+
+
+def test_unknown_jobs(client: TestClient) -> None:
+    assert client.get("/v1/jobs/nope").status_code == 404
+    assert client.get("/v1/jobs/nope/policy").status_code == 404
+    assert client.delete("/v1/jobs/nope").status_code == 404
+    assert client.get("/v1/jobs/..%2Fetc").status_code in (404, 422)
+
+
+def test_cancel_a_queued_job(client: TestClient) -> None:
+    job = client.post("/v1/jobs", json={"task": "punch", "references": "refs", "job_id": "to-cancel"}).json()
+    assert job["status"] == "queued"
+    assert client.delete("/v1/jobs/to-cancel").json()["status"] == "cancelled"
+    assert client.get("/v1/jobs/to-cancel/policy").status_code == 409
+
+
+def test_job_survives_a_killed_worker_and_yields_a_policy(
+    client: TestClient, env: dict[str, Any], tmp_path: Path
+) -> None:
+    body = {"task": "punch", "references": "refs", "iterations": 40, "num_envs": 4, "job_id": "punch-1"}
+    resp = client.post("/v1/jobs", json=body)
+    assert resp.status_code == 202, resp.text
+    assert client.post("/v1/jobs", json=body).json()["id"] == "punch-1"  # idempotent
+    logs = [tmp_path / "worker-a.log", tmp_path / "worker-b.log"]
+    first = spawn_worker(env, logs[0])
+    second = None
+    try:
+        running = wait_for(
+            "training progress past the first checkpoint",
+            lambda: (s := client.get("/v1/jobs/punch-1").json())["iteration"] is not None
+            and s["iteration"] >= 7
+            and s,
+            logs,
+        )
+        assert running["status"] == "running" and running["env_steps"] > 0 and "iteration" in running["message"]
+        first.send_signal(signal.SIGKILL)
+        first.wait(timeout=30)
+        second = spawn_worker(env, logs[1])
+        done = wait_for(
+            "the job to finish in the second worker",
+            lambda: (s := client.get("/v1/jobs/punch-1").json())["status"] in ("succeeded", "failed", "dead") and s,
+            logs,
+        )
+    finally:
+        for proc in (first, second):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                proc.wait(timeout=60)
+    assert done["status"] == JobStatus.SUCCEEDED, done
+    assert done["attempts"] == 2 and done["iteration"] == 39 and done["env_steps"] == 40 * 4 * 4
+    assert "resumed" in logs[1].read_text()
+    run = env["home"] / "runs" / "punch-1"
+    iterations = [json.loads(x)["iteration"] for x in (run / "progress.jsonl").read_text().splitlines()]
+    assert iterations == list(range(40))  # the killed attempt's lines past its checkpoint were dropped
+
+    resp = client.get(done["policy_url"])
+    assert resp.status_code == 200 and resp.headers["content-type"] == "application/zip"
+    out = tmp_path / "policy"
+    zipfile.ZipFile(io.BytesIO(resp.content)).extractall(out)
+    assert {"policy.pt", "policy.pt.json", "policy.onnx", "policy.onnx.json", "reference.npz"} <= {
+        p.name for p in out.iterdir()
+    }
+    loaded = load_policy(out, g1(), 50.0)
+    assert loaded.meta.task == "punch" and loaded.meta.meta["job_id"] == "punch-1"
