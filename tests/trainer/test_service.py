@@ -34,6 +34,7 @@ from services.trainer.config import TrainerSettings
 ROOT = Path(__file__).resolve().parents[2]
 CLAIM_IDLE_MS = 1500
 DEADLINE_S = 240.0  # liveness bound only
+FINAL = ("succeeded", "failed", "dead")
 
 
 @pytest.fixture(scope="module")
@@ -138,13 +139,14 @@ def test_job_survives_a_killed_worker_and_yields_a_policy(
             and s,
             logs,
         )
-        assert running["status"] == "running" and running["env_steps"] > 0 and "iteration" in running["message"]
+        assert running["status"] == "running" and running["env_steps"] > 0
+        assert "iteration" in running["message"]
         first.send_signal(signal.SIGKILL)
         first.wait(timeout=30)
         second = spawn_worker(env, logs[1])
         done = wait_for(
             "the job to finish in the second worker",
-            lambda: (s := client.get("/v1/jobs/punch-1").json())["status"] in ("succeeded", "failed", "dead") and s,
+            lambda: (s := client.get("/v1/jobs/punch-1").json())["status"] in FINAL and s,
             logs,
         )
     finally:
