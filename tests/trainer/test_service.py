@@ -134,9 +134,11 @@ def test_job_survives_a_killed_worker_and_yields_a_policy(
     try:
         running = wait_for(
             "training progress past the first checkpoint",
-            lambda: (s := client.get("/v1/jobs/punch-1").json())["iteration"] is not None
-            and s["iteration"] >= 7
-            and s,
+            lambda: (
+                (s := client.get("/v1/jobs/punch-1").json())["iteration"] is not None
+                and s["iteration"] >= 7
+                and s
+            ),
             logs,
         )
         assert running["status"] == "running" and running["env_steps"] > 0
