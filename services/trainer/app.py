@@ -8,7 +8,7 @@ reward, success), ``GET /v1/jobs/{id}/policy`` downloads the exported policy (zi
 from __future__ import annotations
 
 import threading
-from typing import Annotated
+from typing import Annotated, Any
 
 import redis
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request, Response
@@ -45,7 +45,13 @@ JobsDep = Annotated[TrainJobs, Depends(get_jobs)]
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
-_NOT_FOUND = {404: {"model": ErrorBody, "description": "No such job"}}
+_NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorBody, "description": "No such job"}}
+
+_POLICY_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {"content": {"application/zip": {}}},
+    409: {"model": ErrorBody, "description": "No exported policy yet"},
+    **_NOT_FOUND,
+}
 
 
 def _missing(job_id: str) -> HTTPException:
@@ -73,7 +79,7 @@ def get_job(job_id: str, jobs: JobsDep) -> TrainJobStatus:
 @router.get(
     "/{job_id}/policy",
     response_class=Response,
-    responses={200: {"content": {"application/zip": {}}}, **_NOT_FOUND, 409: {"model": ErrorBody}},
+    responses=_POLICY_RESPONSES,
 )
 def download_policy(job_id: str, jobs: JobsDep) -> Response:
     """The exported policy directory as a zip (policy.pt, policy.onnx, their .json, reference.npz)."""

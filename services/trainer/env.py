@@ -163,7 +163,13 @@ class G1TrackingEnv(VecEnv):
         """Finished episodes per env."""
         self.first_outcome = np.full((n, 3), np.nan)
         """Per env, its first episode's (success, control error m, terminated early) (evaluation)."""
-        self.stats = {"episodes": 0, "eligible": 0, "successes": 0, "error_sum": 0.0, "errors": 0}
+        self.stats: dict[str, float] = {
+            "episodes": 0,
+            "eligible": 0,
+            "successes": 0,
+            "error_sum": 0.0,
+            "errors": 0,
+        }
         """Running counts over finished episodes (the trainer reads and clears them per iteration)."""
         self._reset(np.arange(n))
         self._obs = self._observe()
@@ -385,7 +391,8 @@ class G1TrackingEnv(VecEnv):
             self.target_pos[i], self.goal_frame[i] = ep.target_pos, ep.goal_frame
             self.object_rest[i] = ep.target_pos
             for o_idx, obj in enumerate(self.scene.objects):
-                pose = ep.object_poses.get(obj.name, np.r_[obj.pos, obj.quat])
+                nominal = np.r_[obj.pos, obj.quat]
+                pose = np.asarray(ep.object_poses.get(obj.name, nominal))
                 if o_idx == 0:
                     self.object_rest[i] = pose[:3]
                 if obj.name in self.scene.mocap_of:

@@ -45,8 +45,10 @@ def _trajectory(item: dict[str, Any], where: str) -> bytes:
             path.write_bytes(data)
             RobotTrajectory.load(path)  # validates the schema
         return data
-    fields = {k: item[k] for k in ("text", "source", "meta") if k in item}
-    arrays = {k: np.asarray(item[k], dtype=np.float64) for k in ("root_pos", "root_quat", "joint_pos")}
+    fields: dict[str, Any] = {k: item[k] for k in ("text", "source", "meta") if k in item}
+    arrays: dict[str, Any] = {
+        k: np.asarray(item[k], dtype=np.float64) for k in ("root_pos", "root_quat", "joint_pos")
+    }
     for k in ("hand_state", "object_pose"):
         if item.get(k) is not None:
             arrays[k] = np.asarray(item[k], dtype=np.float64)

@@ -204,7 +204,7 @@ def train(
             iteration=int(kwargs["it"]),
             env_steps=int(state["steps"]),
             mean_reward=state["reward"] / max(1, state["n"]),
-            episodes=st["episodes"],
+            episodes=int(st["episodes"]),
             success_ratio=st["successes"] / st["eligible"] if st["eligible"] else None,
             control_error_m=st["error_sum"] / st["errors"] if st["errors"] else None,
             iteration_s=now - state["t"],
