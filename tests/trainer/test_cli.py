@@ -1,0 +1,45 @@
+"""``dreamctl trainer train|eval`` in-process: a tiny run, its export, its evaluation, bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from services.cli import main
+
+
+def test_train_then_eval(reference_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = tmp_path / "run"
+    args = ["trainer", "train", "--task", "punch", "--references", str(reference_dir), "--iterations", "1"]
+    args += ["--num-envs", "4", "--steps-per-env", "4", "--threads", "1", "--out", str(run)]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert Path(out["policy"]["onnx"]).is_file() and (run / "policy" / "reference.npz").is_file()
+    result = tmp_path / "eval.json"
+    args = ["trainer", "eval", "--task", "punch", "--policy", str(run / "policy"), "--references"]
+    args += [str(reference_dir), "--num-envs", "4", "--threads", "1", "--out", str(result)]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "| punch |" in printed
+    record = json.loads(result.read_text())
+    assert record["episodes"] == 4 and 0.0 <= record["success_ratio"] <= 1.0
+
+
+@pytest.mark.parametrize(
+    ("extra", "field"),
+    [
+        (["--task", "juggle"], "task"),
+        (["--task", "punch", "--iterations", "0"], "iterations"),
+        (["--task", "punch", "--num-envs", "0"], "num_envs"),
+    ],
+)
+def test_bad_input_exits_2_naming_the_field(
+    reference_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], field: str
+) -> None:
+    args = ["trainer", "train", "--references", str(reference_dir), "--out", str(tmp_path / "r")]
+    if "--iterations" not in extra:
+        args += ["--iterations", "1"]
+    assert main(args + extra) == 2
+    assert f"{field}:" in capsys.readouterr().err
