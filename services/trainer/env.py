@@ -62,8 +62,9 @@ class EnvConfig:
     """Physics (and PD) step, s: 200 Hz (DESIGN.md: 200–500 Hz; mjlab's G1 uses 0.005)."""
     control_hz: float = CONTROL_HZ
     """Policy rate, Hz (paper §III-C: 50)."""
-    action_scale: float = 0.25
-    """rad per unit action (legged_gym / mjlab G1)."""
+    action_scale: float | None = None
+    """rad per unit action for every joint; None = mjlab's G1 rule ``0.25 · τ_max / kp`` per joint
+    (weak, stiff joints move less per unit: wrists ~0.07 rad, knees 0.35, ankles 0.44)."""
     action_clip: float = 10.0
     """Raw actions are clipped to ±this (rsl-rl's Gaussian is unbounded)."""
     hand_time_constant_s: float = 0.1
@@ -78,6 +79,14 @@ class EnvConfig:
     """Domain randomisation on (off for deterministic tests and evaluation without DR)."""
     adaptive_sampling: bool = True
     """Failure-adaptive start phases (else every episode starts at frame 0 of a random clip)."""
+
+    def action_scales(self) -> np.ndarray:
+        """(27,) rad per unit action of the action joints."""
+        idx = list(DOF27_JOINT_INDICES)
+        if self.action_scale is not None:
+            return np.full(len(idx), float(self.action_scale))
+        robot = g1()
+        return 0.25 * robot.effort_limit[idx] / robot.kp[idx]
 
     @property
     def decimation(self) -> int:
@@ -127,6 +136,7 @@ class G1TrackingEnv(VecEnv):
         self.robot = robot
         self.default_pos = robot.lock_waist(robot.default_pos)
         self.action_idx = np.array(DOF27_JOINT_INDICES)
+        self._action_scales = self.env_cfg.action_scales()
         self.num_actions = len(DOF27_JOINT_INDICES) + 2
         mid, half = (robot.pos_upper + robot.pos_lower) / 2, (robot.pos_upper - robot.pos_lower) / 2
         f = self.env_cfg.soft_limit_factor
@@ -186,7 +196,7 @@ class G1TrackingEnv(VecEnv):
         a = np.clip(actions.detach().cpu().numpy().astype(np.float64), -cfg.action_clip, cfg.action_clip)
         self.prev_action, self.action = self.action, a
         target = np.tile(self.default_pos, (self.num_envs, 1))
-        target[:, self.action_idx] += cfg.action_scale * a[:, : len(self.action_idx)]
+        target[:, self.action_idx] += self._action_scales * a[:, : len(self.action_idx)]
         alpha = min(1.0, 1.0 / (self.hz * cfg.hand_time_constant_s))
         self.hand_state += alpha * ((a[:, len(self.action_idx) :] > 0.0) - self.hand_state)
         self._update_attachments()

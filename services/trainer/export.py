@@ -24,9 +24,10 @@ __all__ = ["export_policy", "policy_metadata", "reference_trajectory"]
 
 def policy_metadata(task: str, env_cfg: EnvConfig, meta: dict[str, Any] | None = None) -> PolicyMetadata:
     """The metadata of a policy trained with ``env_cfg`` on ``task`` (format set per file)."""
-    base = default_metadata(g1(), task=task, action_scale=env_cfg.action_scale)
+    base = default_metadata(g1(), task=task)
     return base.model_copy(
         update={
+            "action_scale": env_cfg.action_scales().tolist(),
             "observation": policy_observation_terms(),
             "control_hz": env_cfg.control_hz,
             "meta": dict(meta or {}),
