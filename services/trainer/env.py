@@ -328,6 +328,8 @@ class G1TrackingEnv(VecEnv):
         }
         weighted = {k: wt * val for k, (wt, val) in terms.items() if wt != 0.0}
         total = torch.stack(list(weighted.values())).sum(0) if weighted else torch.zeros(self.num_envs)
+        if self.task.only_positive_rewards:
+            total = total.clamp(min=0.0)
         return total, weighted
 
     def _terminated(self, v: StepView) -> np.ndarray:

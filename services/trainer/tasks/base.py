@@ -103,6 +103,10 @@ class TaskConfig:
     """Domain randomisation."""
     task_weight: float = 2.0
     """Weight of :meth:`task_reward`."""
+    only_positive_rewards: bool = True
+    """Clip the per-step total at 0 (legged_gym's ``only_positive_rewards``): while the action-rate
+    and limit costs of an untrained policy outweigh its tracking rewards, a negative step reward
+    teaches it to end episodes early; clipped, falling only loses future reward."""
     window_s: float = 0.5
     """Half-width of the interval around t_g where the task reward and success count, s."""
     episode_s: float = 10.0
