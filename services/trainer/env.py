@@ -143,6 +143,14 @@ class G1TrackingEnv(VecEnv):
         self._limits = (torch.tensor(mid - f * half), torch.tensor(mid + f * half))
         self._effort = torch.tensor(robot.effort_limit)
         self.obs_terms = policy_observation_terms()
+        self._noise_slices: list[tuple[slice, float]] = []
+        start = 0
+        for term in self.obs_terms:
+            amplitude = task.domain.obs_noise.get(term.name, 0.0) * term.scale
+            if amplitude > 0.0:
+                self._noise_slices.append((slice(start, start + term.size), amplitude))
+            start += term.size
+        self._obs_dim = start
         self.hz = self.env_cfg.control_hz
         self.offsets = offsets_in_frames(self.hz)
         self.max_episode_length = round(task.episode_s * self.hz)
@@ -495,19 +503,12 @@ class G1TrackingEnv(VecEnv):
         idx = b.clip_start[self.clip][:, None] + np.clip(self.frame[:, None] + self.offsets[None, :], 0, last)
         return ReferenceWindow(b.joint_pos[idx], b.root_features[idx], b.hand_state[idx])
 
-    def sources(self, noise: bool) -> ObsSources:
-        """The shared observation inputs of every env (with sensor noise when ``noise``)."""
+    def sources(self) -> ObsSources:
+        """The shared observation inputs of every env (noiseless sensor values)."""
         s, sc = self.state, self.scene
         qpos, qvel = s[:, self._qpos0 : self._qpos0 + self.nq], s[:, self._qvel0 : self._qvel0 + self.nv]
         quat, gyro = qpos[:, 3:7].copy(), qvel[:, 3:6].copy()  # imu_in_pelvis is aligned with the pelvis
         q, dq = qpos[:, sc.qpos_adr].copy(), qvel[:, sc.qvel_adr].copy()
-        if noise:
-            nz = self.task.domain.obs_noise
-            gyro += self.rng.uniform(-1, 1, gyro.shape) * nz.get("base_ang_vel", 0.0)
-            q += self.rng.uniform(-1, 1, q.shape) * nz.get("joint_pos_rel", 0.0)
-            dq += self.rng.uniform(-1, 1, dq.shape) * nz.get("joint_vel_rel", 0.0)
-            tilt = nz.get("projected_gravity", 0.0)
-            quat = quat + self.rng.uniform(-1, 1, quat.shape) * tilt / 2.0
         obj_pos, obj_quat = self._object_world()
         R_wp = quat_to_mat_np(qpos[:, 3:7])
         pos_b = np.einsum("nji,nj->ni", R_wp, obj_pos - qpos[:, :3])
@@ -524,10 +525,16 @@ class G1TrackingEnv(VecEnv):
             reference=self._window(),
         )
 
+    def _noise(self) -> np.ndarray:
+        """(N, obs_dim) uniform sensor noise on the noisy terms, scaled like their term."""
+        out = np.zeros((self.num_envs, self._obs_dim), dtype=np.float32)
+        for sl, amplitude in self._noise_slices:
+            out[:, sl] = self.rng.uniform(-amplitude, amplitude, (self.num_envs, sl.stop - sl.start))
+        return out
+
     def _observe(self) -> TensorDict:
-        noisy = self.env_cfg.randomize
-        policy = build_observation(self.obs_terms, self.sources(noise=noisy))
-        clean = build_observation(self.obs_terms, self.sources(noise=False)) if noisy else policy
+        clean = build_observation(self.obs_terms, self.sources())
+        policy = clean + self._noise() if self.env_cfg.randomize else clean
         v = self.view()
         R_wp = quat_to_mat_np(v.root_quat.numpy())
         lin_b = np.einsum("nji,nj->ni", R_wp, v.root_lin_vel_w.numpy())

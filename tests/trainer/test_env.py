@@ -51,7 +51,7 @@ def test_observation_is_the_gateways(bank: ReferenceBank) -> None:
     try:
         env.step(torch.randn(3, 29) * 0.3)
         obs = env.get_observations()["policy"].numpy()
-        src = env.sources(noise=False)
+        src = env.sources()
         meta = policy_metadata("punch", env.env_cfg)
         for i in range(3):
             clip = bank.motions[int(env.clip[i])]
