@@ -59,3 +59,39 @@ def test_recording_source_skips_damping_commands(tmp_path: Path) -> None:
     Recorder(empty, {}).close()
     with pytest.raises(InvalidInput, match="no non-damping command"):
         RecordingSource(empty)
+
+
+def test_reference_tracking_policy_needs_and_plays_its_reference(tmp_path: Path) -> None:
+    from protos.policy import (
+        DEFAULT_OBSERVATION,
+        OBSERVATION_TERMS,
+        REFERENCE_FILE,
+        ObsTerm,
+        build_rsl_rl_actor,
+        default_metadata,
+        export_rsl_rl_actor,
+    )
+
+    terms = [*DEFAULT_OBSERVATION] + [
+        ObsTerm(name=n, size=OBSERVATION_TERMS[n]) for n in ("ref_joint_pos", "ref_root", "ref_hand_state")
+    ]
+    meta = default_metadata(g1(), task="punch").model_copy(update={"observation": terms})
+    paths = export_rsl_rl_actor(build_rsl_rl_actor(meta), meta, tmp_path, formats=("torchscript",))
+    with pytest.raises(InvalidInput, match="reference"):
+        load_policy(paths["torchscript"], g1(), 50.0)
+    frames = 30
+    RobotTrajectory(
+        fps=50.0,
+        root_pos=np.tile([0.0, 0.0, 0.75], (frames, 1)),
+        root_quat=np.tile([1.0, 0, 0, 0], (frames, 1)),
+        joint_pos=np.tile(g1().default_pos, (frames, 1)),
+    ).save(tmp_path / REFERENCE_FILE)
+    policy = load_policy(paths["torchscript"], g1(), 50.0)
+    assert policy.reference is not None and policy.reference.num_frames == frames
+    source = PolicySource(policy)
+    source.reset()
+    for _ in range(3):
+        source.step(StateMsg(q=g1().default_pos.copy()))
+    assert source.builder.frame == 3 and source.last_obs.shape == (meta.obs_dim,)
+    source.reset()
+    assert source.builder.frame == 0
