@@ -151,6 +151,18 @@ def test_job_survives_a_killed_worker_and_yields_a_policy(
             lambda: (s := client.get("/v1/jobs/punch-1").json())["status"] in FINAL and s,
             logs,
         )
+        # a running job is cancelled at its next iteration; the worker stays up
+        client.post("/v1/jobs", json=body | {"job_id": "punch-2", "iterations": 1000})
+        wait_for(
+            "the second job to run",
+            lambda: (client.get("/v1/jobs/punch-2").json()["iteration"] or 0) >= 1,
+            logs,
+        )
+        assert client.delete("/v1/jobs/punch-2").json()["status"] == "cancelled"
+        wait_for("the cancelled job to stop", lambda: "job punch-2 cancelled" in logs[1].read_text(), logs)
+        assert second.poll() is None
+        assert client.get("/v1/jobs/punch-2").json()["status"] == "cancelled"
+        assert client.get("/v1/jobs/punch-2/policy").status_code == 409
     finally:
         for proc in (first, second):
             if proc is not None and proc.poll() is None:
