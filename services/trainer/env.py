@@ -407,7 +407,8 @@ class G1TrackingEnv(VecEnv):
         for j, i in enumerate(ids):
             c = int(clips[j])
             s, n = int(b.clip_start[c]), int(b.clip_len[c])
-            ep = self.task.episode(b.tasks[c], b.hand_pos[s : s + n], b.key_pos[s : s + n], self.rng)
+            rng = self.rng if noise else None
+            ep = self.task.episode(b.tasks[c], b.hand_pos[s : s + n], b.key_pos[s : s + n], rng)
             self.target_pos[i], self.goal_frame[i] = ep.target_pos, ep.goal_frame
             self.object_rest[i] = ep.target_pos
             for o_idx, obj in enumerate(self.scene.objects):
@@ -422,6 +423,7 @@ class G1TrackingEnv(VecEnv):
                 elif obj.name in self.scene.free_qpos_of:
                     a = self.scene.free_qpos_of[obj.name]
                     qpos[j, a : a + 7] = pose
+            self._set_sizes(int(i), ep.object_sizes)
             if noise:
                 self._randomize_model(int(i))
         state = np.zeros((k, self.nstate))
@@ -438,6 +440,18 @@ class G1TrackingEnv(VecEnv):
         self.min_error[ids] = np.inf
         lo, hi = self.task.domain.push_interval_s
         self.push_timer[ids] = self.rng.uniform(lo, hi, k)
+
+    def _set_sizes(self, i: int, sizes: dict[str, np.ndarray]) -> None:
+        """Give env ``i``'s object boxes this episode's extents (nominal for the others)."""
+        m, base = self.models[i], self.scene.model
+        for name, body in self.scene.object_body_of.items():
+            g = int(base.body_geomadr[body])
+            half = sizes[name] / 2.0 if name in sizes else base.geom_size[g]
+            if np.array_equal(m.geom_size[g], half):
+                continue
+            m.geom_size[g] = half
+            m.geom_rbound[g] = float(np.linalg.norm(half))
+            m.geom_aabb[g, 3:] = half
 
     def _randomize_model(self, i: int) -> None:
         dr, m = self.task.domain, self.models[i]

@@ -107,3 +107,47 @@ def test_pd_gains_are_the_embodiments(bank: ReferenceBank) -> None:
         assert env.env_cfg.decimation == 4
     finally:
         env.close()
+
+
+def test_a_prior_instance_places_and_sizes_the_scene(bank: ReferenceBank) -> None:
+    from protos.tasks import HandSchedule, KeypointTarget, Scene, SceneObject, TaskInstance
+    from protos.trajectory import RobotTrajectory
+    from services.trainer.export import reference_trajectory
+
+    table = SceneObject(name="table", role="table", size=(0.5, 0.8, 0.70), pos=(0.55, -0.1, 0.35))
+    cube = SceneObject(
+        name="cube", role="cube", size=(0.06, 0.06, 0.06), pos=(0.33, -0.1, 0.73), movable=True
+    )
+    instance = TaskInstance(
+        task="pick",
+        text="a person picks up a cube",
+        num_frames=100,
+        targets=(
+            KeypointTarget(keypoint="right_wrist", frames=(40,), xyz=((0.33, -0.1, 0.73),), role="goal"),
+        ),
+        hands=HandSchedule(),
+        scene=Scene(objects=(cube, table), manipulated="cube"),
+        events={"contact": 40},
+    )
+    clip = reference_trajectory(bank.motions[0])
+    clip = RobotTrajectory(
+        fps=clip.fps,
+        root_pos=clip.root_pos,
+        root_quat=clip.root_quat,
+        joint_pos=clip.joint_pos,
+        meta={"task": instance.model_dump(mode="json")},
+    )
+    one = ReferenceBank.from_trajectories([clip], 50.0)
+    env = G1TrackingEnv(make_task("pick"), one, 2, EnvConfig(randomize=False))
+    try:
+        sc = env.scene
+        g = int(sc.model.body_geomadr[sc.object_body_of["table"]])
+        np.testing.assert_allclose(env.models[0].geom_size[g], [0.25, 0.4, 0.35])
+        m = sc.mocap_of["table"]
+        np.testing.assert_allclose(
+            env.control[0, env._mocap_pos0 + 3 * m : env._mocap_pos0 + 3 * m + 2], [0.55, -0.1]
+        )
+        assert env.goal_frame[0] == 100  # contact frame 40 at 20 fps -> 2 s at 50 Hz
+        np.testing.assert_allclose(env.target_pos[0][2], 0.73)
+    finally:
+        env.close()

@@ -77,11 +77,13 @@ class EpisodeTask:
         object_poses: Object name → (7,) start-frame pose (xyz, quat w x y z).
         target_pos: (3,) interaction point, m (start frame = world).
         goal_frame: t_g in frames of the control rate.
+        object_sizes: Object name → (3,) full extents for this episode, m (others: nominal).
     """
 
     object_poses: dict[str, np.ndarray]
     target_pos: np.ndarray
     goal_frame: int
+    object_sizes: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def goal_frame_of(instance: TaskInstance, hz: float, event: str = "contact") -> int | None:
@@ -127,7 +129,7 @@ class TaskConfig:
         instance: TaskInstance | None,
         hand_pos: np.ndarray,
         key_pos: np.ndarray,
-        rng: np.random.Generator,
+        rng: np.random.Generator | None,
     ) -> EpisodeTask:
         """Place the scene for one episode of a clip.
 
@@ -135,7 +137,7 @@ class TaskConfig:
             instance: The clip's task instance (prior batches), or None.
             hand_pos: (T, 2, 3) the clip's reference hand sites.
             key_pos: (T, K, 3) the clip's reference key bodies.
-            rng: Random generator.
+            rng: Random generator for the object-pose randomisation; None = none.
         """
         return EpisodeTask({}, np.zeros(3), 0)
 

@@ -69,23 +69,25 @@ class ObjectTask(TaskConfig):
         instance: TaskInstance | None,
         hand_pos: np.ndarray,
         key_pos: np.ndarray,
-        rng: np.random.Generator,
+        rng: np.random.Generator | None,
     ) -> EpisodeTask:
         """Poses from the instance, else placed on the reference at t_g (module doc)."""
         nominal = self.nominal()
         poses = {o.name: _pose(o) for o in nominal}
+        sizes: dict[str, np.ndarray] = {}
         frame = None
         if instance is not None and instance.task == self.name:
             frame = goal_frame_of(instance, self.hz)
             for obj in instance.scene.objects:
                 if obj.name in poses:
                     poses[obj.name] = _pose(obj)
+                    sizes[obj.name] = np.asarray(obj.size, dtype=np.float64)
         if frame is None:
             frame = int(self.goal_fraction * (len(key_pos) - 1))
             shift = self.anchor(key_pos, frame) - np.asarray(nominal[0].pos) if nominal else np.zeros(3)
             for name in poses:
                 poses[name][:3] += shift
-        jitter = rng.uniform(-1, 1, 3) * self.domain.object_pos_m
+        jitter = np.zeros(3) if rng is None else rng.uniform(-1, 1, 3) * self.domain.object_pos_m
         jitter[2] = 0.0
         for name in poses:
             poses[name][:3] += jitter
@@ -97,7 +99,7 @@ class ObjectTask(TaskConfig):
                 target = poses[root.name][:3] + np.asarray(poses[name][:3]) - np.asarray(root.pos)
         else:
             target = self.anchor(key_pos, frame) + jitter
-        return EpisodeTask(poses, target, int(frame))
+        return EpisodeTask(poses, target, int(frame), sizes)
 
     def after_goal(self, v: StepView) -> torch.Tensor:
         """(N,) bool: t ≥ t_g."""
@@ -243,7 +245,7 @@ class VerticalWipeTask(ObjectTask):
         instance: TaskInstance | None,
         hand_pos: np.ndarray,
         key_pos: np.ndarray,
-        rng: np.random.Generator,
+        rng: np.random.Generator | None,
     ) -> EpisodeTask:
         """Wall placed behind the reference's wrist at t_g; target = that wrist point (or the instance's)."""
         ep = super().episode(instance, hand_pos, key_pos, rng)
@@ -254,7 +256,7 @@ class VerticalWipeTask(ObjectTask):
                 target = np.asarray(goals[0].xyz[0], dtype=np.float64)
         else:
             ep.object_poses["wall"][:3] = [target[0] + 0.05, target[1], 0.9]
-        return EpisodeTask(ep.object_poses, target, ep.goal_frame)
+        return EpisodeTask(ep.object_poses, target, ep.goal_frame, ep.object_sizes)
 
     def task_reward(self, v: StepView) -> torch.Tensor:
         """1 while the wrist is within λ of the target in the window."""
@@ -279,7 +281,7 @@ class DeepSquatTask(ObjectTask):
         instance: TaskInstance | None,
         hand_pos: np.ndarray,
         key_pos: np.ndarray,
-        rng: np.random.Generator,
+        rng: np.random.Generator | None,
     ) -> EpisodeTask:
         """Target = the instance's pelvis goal, else the reference's lowest pelvis point."""
         if instance is not None and instance.task == self.name:

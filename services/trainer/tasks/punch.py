@@ -51,7 +51,7 @@ class PunchTask(TaskConfig):
         instance: TaskInstance | None,
         hand_pos: np.ndarray,
         key_pos: np.ndarray,
-        rng: np.random.Generator,
+        rng: np.random.Generator | None,
     ) -> EpisodeTask:
         """Target and t_g from the instance, else from the reference's furthest right-wrist reach."""
         target, frame = None, None
@@ -67,7 +67,8 @@ class PunchTask(TaskConfig):
             ahead = wrist[lo:hi, 0] - pelvis[lo:hi, 0]
             frame = lo + int(np.argmax(ahead))
             target = wrist[frame].copy()
-        target = target + rng.uniform(-1, 1, 3) * self.domain.object_pos_m
+        if rng is not None:
+            target = target + rng.uniform(-1, 1, 3) * self.domain.object_pos_m
         pose = np.r_[target, 1.0, 0.0, 0.0, 0.0]
         return EpisodeTask({"target": pose}, target, int(frame))
 
