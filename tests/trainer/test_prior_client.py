@@ -1,13 +1,13 @@
-"""The prior batch client against a real HTTP server speaking the assumed batches contract."""
+"""The prior batch client against a real HTTP server speaking the prior's TrajectoryPage contract."""
 
 from __future__ import annotations
 
-import base64
 import json
 import threading
 from collections.abc import Iterator
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
+from typing import Any
 from urllib.parse import parse_qs, urlparse
 
 import numpy as np
@@ -16,11 +16,20 @@ import pytest
 from protos.errors import InvalidInput
 from protos.trajectory import RobotTrajectory
 from services.trainer.prior_client import fetch_batch
+from services.trainer.references import ReferenceBank, load_trajectories
+
+INSTANCE: dict[str, Any] = {
+    "task": "punch",
+    "text": "a person punches with the right wrist",
+    "num_frames": 100,
+    "targets": [{"keypoint": "right_wrist", "frames": [60], "xyz": [[0.5, -0.1, 1.0]], "role": "goal"}],
+    "events": {"contact": 60},
+}
 
 
 @pytest.fixture
 def server(reference_dir: Path) -> Iterator[tuple[str, list[str]]]:
-    files = sorted(reference_dir.glob("*.npz"))
+    clips = [RobotTrajectory.load(p) for p in sorted(reference_dir.glob("*.npz"))]
     seen: list[str] = []
 
     class Handler(BaseHTTPRequestHandler):
@@ -28,30 +37,38 @@ def server(reference_dir: Path) -> Iterator[tuple[str, list[str]]]:
             url = urlparse(self.path)
             seen.append(self.path)
             if url.path != "/v1/batches/b1/trajectories":
-                self.send_response(404)
-                self.end_headers()
+                self._send(404, {"error": {"status": 404, "code": "not_found", "message": "no batch"}})
                 return
-            page = int(parse_qs(url.query).get("page", ["0"])[0])
-            if page == 0:  # a file, base64
-                data = base64.b64encode(files[0].read_bytes()).decode()
-                items = [{"name": files[0].name, "npz_base64": data}]
-            else:  # the fields as JSON
-                t = RobotTrajectory.load(files[1])
-                items = [
-                    {
+            query = parse_qs(url.query)
+            offset, limit = int(query["offset"][0]), int(query["limit"][0])
+            items = [
+                {
+                    "index": i,
+                    "trajectory": {
                         "fps": t.fps,
+                        "joint_names": list(t.joint_names),
                         "root_pos": t.root_pos.tolist(),
                         "root_quat": t.root_quat.tolist(),
                         "joint_pos": t.joint_pos.tolist(),
+                        "hand_state": None,
                         "text": t.text,
-                    }
-                ]
-            body = json.dumps({"trajectories": items, "next_page": 1 if page == 0 else None}).encode()
-            self.send_response(200)
+                    },
+                    "instance": INSTANCE,
+                    "filters": [{"name": "root_height", "passed": True, "value": 0.7, "threshold": 0.5}],
+                }
+                for i, t in enumerate(clips)
+            ][offset : offset + 1]  # one per page, whatever the limit: the client must follow next_offset
+            nxt = offset + 1 if offset + 1 < len(clips) else None
+            body = {"batch": "b1", "offset": offset, "limit": limit, "total": len(clips), "next_offset": nxt}
+            self._send(200, body | {"items": items})
+
+        def _send(self, status: int, obj: object) -> None:
+            data = json.dumps(obj).encode()
+            self.send_response(status)
             self.send_header("Content-Type", "application/json")
-            self.send_header("Content-Length", str(len(body)))
+            self.send_header("Content-Length", str(len(data)))
             self.end_headers()
-            self.wfile.write(body)
+            self.wfile.write(data)
 
         def log_message(self, *args: object) -> None:
             pass
@@ -66,13 +83,15 @@ def server(reference_dir: Path) -> Iterator[tuple[str, list[str]]]:
 def test_fetches_pages_and_caches(server: tuple[str, list[str]], reference_dir: Path, tmp_path: Path) -> None:
     url, seen = server
     out = fetch_batch(url, "b1", tmp_path)
-    got = [RobotTrajectory.load(p) for p in sorted(out.glob("*.npz"))]
+    got = load_trajectories(out)
     want = [RobotTrajectory.load(p) for p in sorted(reference_dir.glob("*.npz"))]
     assert len(got) == 2
-    np.testing.assert_allclose(got[0].joint_pos, want[0].joint_pos)
-    np.testing.assert_allclose(got[1].root_pos, want[1].root_pos)
+    np.testing.assert_allclose(got[1].joint_pos, want[1].joint_pos)
+    assert got[0].meta["task"]["task"] == "punch"
     calls = len(seen)
     assert fetch_batch(url, "b1", tmp_path) == out and len(seen) == calls  # cached by batch id
+    bank = ReferenceBank.from_trajectories(got, 50.0)
+    assert bank.tasks[0] is not None and bank.tasks[0].events["contact"] == 60
 
 
 def test_unknown_batch_and_unreachable_server(server: tuple[str, list[str]], tmp_path: Path) -> None:
