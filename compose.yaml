@@ -61,6 +61,24 @@ services:
     depends_on: [redis]
     deploy: { replicas: 1 }
 
+  trainer-api:
+    <<: *dreamctl
+    command: ["serve", "trainer", "--host", "0.0.0.0", "--port", "8104"]
+    ports: ["8104:8104"]
+    depends_on: [redis]
+    environment: { DREAMCTL_TRAINER_PRIOR_URL: "http://prior-api:8102" }
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8104/healthz')"]
+      interval: 10s
+      retries: 5
+
+  trainer-worker:
+    <<: *dreamctl
+    command: ["trainer", "worker"]
+    depends_on: [redis, prior-api]
+    environment: { DREAMCTL_TRAINER_PRIOR_URL: "http://prior-api:8102" }
+    deploy: { replicas: 1 }
+
   gateway:
     <<: *dreamctl
     command: ["serve", "gateway", "--host", "0.0.0.0", "--port", "8040"]

@@ -26,6 +26,7 @@ import argparse
 import os
 import signal
 import sys
+from dataclasses import replace
 from pathlib import Path
 from types import FrameType
 
@@ -33,7 +34,7 @@ from protos.errors import InvalidInput
 
 __all__ = ["plan", "register"]
 
-PORTS = {"retarget-api": 8101, "prior-api": 8102, "trainer-api": 8103, "gateway": 8040}
+PORTS = {"retarget-api": 8101, "prior-api": 8102, "trainer-api": 8104, "gateway": 8040}
 """Default HTTP ports (``--base-port`` shifts them all)."""
 
 ZENOH_PORT = 7448
@@ -45,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("up", help="start every service on this machine, supervised (Ctrl-C stops all)")
     p.add_argument("--home", type=Path, help="DREAMCTL_HOME for every service (default: the setting)")
     p.add_argument("--host", default="127.0.0.1", help="bind address of the HTTP APIs")
-    p.add_argument("--base-port", type=int, help="ports from here on (default 8101/8102/8103/8040)")
+    p.add_argument("--base-port", type=int, help="ports from here on (default 8101/8102/8104/8040)")
     p.add_argument("--retarget-workers", type=int, default=2, help="retarget worker processes (default 2)")
     p.add_argument("--prior-workers", type=int, default=1, help="prior worker processes (default 1)")
     p.add_argument("--trainer-workers", type=int, default=1, help="trainer worker processes (default 1)")
@@ -118,8 +119,11 @@ def plan(args: argparse.Namespace, home: Path) -> tuple[list, list[tuple[str, st
     elif api("prior-api", ("serve", "prior"), ("--checkpoint", checkpoint)):
         workers("prior-worker", ("prior", "worker"), args.prior_workers)
 
+    n_trainer = len(specs)
     if api("trainer-api", ("serve", "trainer")):
         workers("trainer-worker", ("trainer", "worker"), args.trainer_workers)
+    prior_url = {"DREAMCTL_TRAINER_PRIOR_URL": f"http://{url_host}:{ports['prior-api']}"}
+    specs[n_trainer:] = [replace(s, env={**s.env, **prior_url}) for s in specs[n_trainer:]]
 
     zenoh = f"tcp/127.0.0.1:{args.zenoh_port}"
     gw_port = ports["gateway"]

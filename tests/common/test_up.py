@@ -79,7 +79,7 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
     home = tmp_path / "home"
     base = _free_port_block(4)
     env = {**os.environ, "DREAMCTL_HOME": str(home), "PYTHONUNBUFFERED": "1"}
-    args = ["up", "--retarget-workers", "1", "--no-sim", "--base-port", str(base)]
+    args = ["up", "--retarget-workers", "1", "--trainer-workers", "0", "--no-sim", "--base-port", str(base)]
     args += ["--zenoh-port", str(_free_port_block(1))]
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.cli", *args],
@@ -104,7 +104,8 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
                 break
         text = "".join(lines)
         assert "retarget-api       up" in text and "gateway            up" in text, text
-        assert set(pids) == {"retarget-api", "retarget-worker-1", "gateway"}, text
+        assert {"retarget-api", "retarget-worker-1", "trainer-api", "gateway"} <= set(pids), text
+        assert "NOT HEALTHY" not in text, text
 
         os.kill(pids["retarget-worker-1"], signal.SIGKILL)
         os.kill(pids["retarget-api"], signal.SIGKILL)
@@ -129,7 +130,7 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
 
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=60) == 0
-        children = [*restarted.values(), pids["gateway"]]
+        children = [*restarted.values(), pids["gateway"], pids["trainer-api"]]
         for _ in range(50):
             if not any(_alive(p) for p in children):
                 break
