@@ -1,5 +1,13 @@
-# The dreamctl system. Infrastructure first; services are added as they land (see the issues).
+# The dreamctl system: `docker compose --env-file deploy/.env up` (copy deploy/env.example first).
+# Every service runs a `dreamctl` subcommand from the same image; tests/test_compose.py checks that
+# each command exists and each environment variable is read by a settings class.
 name: dreamctl
+
+x-dreamctl: &dreamctl
+  build: { context: ., dockerfile: deploy/Dockerfile.cpu }
+  env_file: [deploy/.env]   # DREAMCTL_API_TOKEN: mutating routes need it; only /healthz is open
+  volumes: [artifacts:/data]
+  restart: unless-stopped
 
 services:
   redis:
@@ -19,11 +27,61 @@ services:
       - "./deploy/zenoh-users.txt:/etc/zenoh/users.txt:ro"
     ports: ["7447:7447"]
 
+  retarget-api:
+    <<: *dreamctl
+    command: ["serve", "retarget", "--host", "0.0.0.0", "--port", "8101"]
+    ports: ["8101:8101"]
+    depends_on: [redis]
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8101/healthz')"]
+      interval: 10s
+      retries: 5
+
+  retarget-worker:
+    <<: *dreamctl
+    command: ["retarget", "worker"]
+    depends_on: [redis]
+    deploy: { replicas: 2 }
+
+  prior-api:   # needs a checkpoint in the artifact volume: dreamctl prior train --out /data/checkpoints/demo-prior
+    <<: *dreamctl
+    command: ["serve", "prior", "--checkpoint", "demo-prior", "--host", "0.0.0.0", "--port", "8102"]
+    ports: ["8102:8102"]
+    depends_on: [redis]
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8102/healthz')"]
+      interval: 10s
+      retries: 5
+    # On a GPU host (CUDA image) reserve a device:
+    # deploy: { resources: { reservations: { devices: [{ driver: nvidia, count: 1, capabilities: [gpu] }] } } }
+
+  prior-worker:
+    <<: *dreamctl
+    command: ["prior", "worker"]
+    depends_on: [redis]
+    deploy: { replicas: 1 }
+
+  trainer-api:
+    <<: *dreamctl
+    command: ["serve", "trainer", "--host", "0.0.0.0", "--port", "8104"]
+    ports: ["8104:8104"]
+    depends_on: [redis]
+    environment: { DREAMCTL_TRAINER_PRIOR_URL: "http://prior-api:8102" }
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8104/healthz')"]
+      interval: 10s
+      retries: 5
+
+  trainer-worker:
+    <<: *dreamctl
+    command: ["trainer", "worker"]
+    depends_on: [redis, prior-api]
+    environment: { DREAMCTL_TRAINER_PRIOR_URL: "http://prior-api:8102" }
+    deploy: { replicas: 1 }
+
   gateway:
-    build: { context: ., dockerfile: deploy/Dockerfile.cpu }
+    <<: *dreamctl
     command: ["serve", "gateway", "--host", "0.0.0.0", "--port", "8040"]
-    env_file: [deploy/.env]   # DREAMCTL_API_TOKEN is required here: mutating routes need it
-    volumes: [artifacts:/data]
     ports: ["8040:8040"]
     depends_on: [zenoh]
     healthcheck:
