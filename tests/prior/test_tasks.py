@@ -255,3 +255,28 @@ def test_instance_schema_rejects_bad_targets() -> None:
         Scene(objects=(box, box))
     with pytest.raises(ValidationError, match="> 0"):
         SceneObject(name="b", role="box", size=(0.0, 1.0, 1.0), pos=(0.0, 0.0, 0.0))
+
+
+def test_stationary_templates_hold_the_feet_at_the_nominal_stance() -> None:
+    """Feet targets on every frame for stationary tasks; Step & Punch steps, so it has none."""
+    from services.prior.tasks.geometry import nominal_feet
+
+    feet = nominal_feet()
+    assert feet["left_foot"][1] > 0.05 and feet["right_foot"][1] < -0.05  # left is +y
+    for name, template in TASKS.items():
+        s = template.sample(1)
+        held = {t.keypoint: t for t in s.instance.targets if t.keypoint in feet}
+        if name == "step_punch":
+            assert held == {}
+            continue
+        assert set(held) == {"left_foot", "right_foot"}, name
+        for k, t in held.items():
+            assert t.role == "shaping" and t.frames == tuple(range(s.num_frames)) and t.xyz == (feet[k],)
+    # the held feet are where the G1 stands: the lowest sole point on the floor, x and y as at rest
+    from protos.embodiment import FEATURE_KEYPOINTS, FOOT_SOLE_POINTS
+
+    for name in feet:
+        pos, rot = rest_frame_pose(dict(FEATURE_KEYPOINTS)[name])
+        lowest = min(float((rot @ np.array(p))[2]) for p in FOOT_SOLE_POINTS.values())
+        assert feet[name][2] + lowest == pytest.approx(0.0, abs=1e-9)
+        assert feet[name][:2] == pytest.approx(tuple(pos[:2]))

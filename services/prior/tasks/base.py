@@ -21,9 +21,10 @@ from protos.rotations import mat_to_quat_np
 from protos.tasks import FilterSpec, HandInterval, KeypointTarget, TaskInstance
 from services.prior.guidance import Constraint
 from services.prior.post_optimize import PostOptWeights
-from services.prior.tasks.geometry import elbow_wrist_length
+from services.prior.tasks.geometry import elbow_wrist_length, nominal_feet
 
 __all__ = [
+    "FeetStance",
     "KneeStance",
     "SideGraspElbow",
     "TaskSample",
@@ -82,6 +83,29 @@ class KneeStance:
             xyz = rng.normal(mean, self.std_m)
             out.append(KeypointTarget(keypoint=name, frames=frames, xyz=(tuple(xyz),), role="shaping"))
         return tuple(out)
+
+
+@dataclass(frozen=True, kw_only=True)
+class FeetStance:
+    """Both feet held at the G1's nominal stance over the clip (our addition, not the appendix's).
+
+    The appendix keeps Pick and Drawer Open stationary with knee targets; a prior trained on little
+    standing data (the demo mixture: climbing, crawling, carrying) walks whatever the prompt, and
+    the ``foot_stability`` filter then rejects every sample. Holding the feet where the G1 stands at
+    its nominal pose (``geometry.nominal_feet``) makes stationary samples in-distribution for the
+    guidance. Set a template's ``feet`` to None for the appendix's prompts alone.
+    """
+
+    frame_stride: int = 1
+    """Feet are held at frames 0, stride, 2·stride, … (1 = every frame)."""
+
+    def targets(self, num_frames: int) -> tuple[KeypointTarget, ...]:
+        """One held position per foot (role ``shaping``)."""
+        frames = tuple(range(0, num_frames, max(1, self.frame_stride)))
+        return tuple(
+            KeypointTarget(keypoint=name, frames=frames, xyz=(xyz,), role="shaping")
+            for name, xyz in nominal_feet().items()
+        )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -163,6 +187,8 @@ class TaskTemplate(ABC):
     sdf_frames: tuple[str, ...] = ()
     """G1 frames kept clear of the scene's obstacles by the post-optimisation (subset of
     ``post_optimize.SDF_FRAMES``)."""
+    feet: FeetStance | None = None
+    """Feet held at the nominal stance (stationary tasks set it; :class:`FeetStance`)."""
 
     @property
     @abstractmethod
@@ -195,7 +221,10 @@ class TaskTemplate(ABC):
                 f"{FEATURE_FPS:g} fps, got {T}",
             )
         gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-        return TaskSample(self._sample(gen, T))
+        instance = self._sample(gen, T)
+        if self.feet is not None:
+            instance = instance.model_copy(update={"targets": (*instance.targets, *self.feet.targets(T))})
+        return TaskSample(instance)
 
 
 def spec(name: str, **params: object) -> FilterSpec:

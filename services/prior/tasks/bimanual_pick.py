@@ -22,7 +22,7 @@ from protos.tasks import (
     TaskInstance,
 )
 from services.prior.post_optimize import PostOptWeights
-from services.prior.tasks.base import TaskTemplate, closed_from, frame_in, spec, uniform
+from services.prior.tasks.base import FeetStance, TaskTemplate, closed_from, frame_in, spec, uniform
 from services.prior.tasks.deep_squat import STANCE_WEIGHTS
 
 __all__ = ["BimanualPickTask"]
@@ -33,6 +33,8 @@ class BimanualPickTask(TaskTemplate):
     """Bimanual Pick config; positions in the start frame."""
 
     name = "bimanual_pick"
+    feet: FeetStance | None = field(default_factory=FeetStance)
+    """Feet held at the nominal stance (``base.FeetStance``; None: the appendix's prompts alone)."""
     text: str = "a person uses both hands to pick an object from the floor"
     num_frames: int = 160
     """8 s: squat and grasp by frame 80, lift by frame 120, stand."""

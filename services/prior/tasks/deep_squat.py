@@ -13,7 +13,7 @@ import numpy as np
 
 from protos.tasks import FilterSpec, HandSchedule, KeypointTarget, Scene, TaskInstance
 from services.prior.post_optimize import PostOptWeights
-from services.prior.tasks.base import TaskTemplate, frame_in, spec, uniform
+from services.prior.tasks.base import FeetStance, TaskTemplate, frame_in, spec, uniform
 
 __all__ = ["STANCE_WEIGHTS", "DeepSquatTask"]
 
@@ -26,6 +26,8 @@ class DeepSquatTask(TaskTemplate):
     """Deep Squat config; positions in the start frame."""
 
     name = "deep_squat"
+    feet: FeetStance | None = field(default_factory=FeetStance)
+    """Feet held at the nominal stance (``base.FeetStance``; None: the appendix's prompts alone)."""
     text: str = "a person performs squats"
     num_frames: int = 120
     """6 s: down by the goal frame, then up again."""

@@ -23,7 +23,16 @@ from protos.tasks import (
     SlideJoint,
     TaskInstance,
 )
-from services.prior.tasks.base import KneeStance, TaskTemplate, closed_from, frame_in, quat_of, spec, uniform
+from services.prior.tasks.base import (
+    FeetStance,
+    KneeStance,
+    TaskTemplate,
+    closed_from,
+    frame_in,
+    quat_of,
+    spec,
+    uniform,
+)
 from services.prior.tasks.geometry import palm_offset, rest_frame_pose
 
 __all__ = ["DrawerOpenTask"]
@@ -34,6 +43,8 @@ class DrawerOpenTask(TaskTemplate):
     """Drawer Open config; positions in the start frame."""
 
     name = "drawer_open"
+    feet: FeetStance | None = field(default_factory=FeetStance)
+    """Feet held at the nominal stance (``base.FeetStance``; None: the appendix's prompts alone)."""
     text: str = "a person stands and pulls a drawer open with their right hand"
     num_frames: int = 120
     """6 s: the handle is reached by frame 40, the pull takes the rest."""

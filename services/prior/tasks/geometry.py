@@ -23,6 +23,7 @@ __all__ = [
     "elbow_wrist_length",
     "frame_poses_np",
     "has_frame",
+    "nominal_feet",
     "palm_offset",
     "rest_frame_pose",
     "sole_points",
@@ -128,6 +129,22 @@ def rest_frame_pose(frame: str) -> tuple[np.ndarray, np.ndarray]:
     """
     p, r = _rest(frame)
     return np.array(p), np.array(r).reshape(3, 3)
+
+
+def nominal_feet() -> dict[str, tuple[float, float, float]]:
+    """Start-frame positions of the ``left_foot`` / ``right_foot`` keypoints in the default stance.
+
+    The feature keypoints of the feet (``embodiment.FEATURE_KEYPOINTS``) at :func:`rest_frame_pose`,
+    lowered so that the lowest sole point is on the floor (z = 0): (0.00, ±0.12, 0.04) m for the
+    Menagerie G1.
+    """
+    keypoint_frame = dict(emb.FEATURE_KEYPOINTS)
+    out = {}
+    for name in ("left_foot", "right_foot"):
+        pos, rot = rest_frame_pose(keypoint_frame[name])
+        sole = min(float((rot @ np.array(p))[2]) for p in emb.FOOT_SOLE_POINTS.values())
+        out[name] = (float(pos[0]), float(pos[1]), float(-sole))
+    return out
 
 
 @functools.cache

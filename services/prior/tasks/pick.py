@@ -30,6 +30,7 @@ from protos.tasks import (
     TaskInstance,
 )
 from services.prior.tasks.base import (
+    FeetStance,
     KneeStance,
     SideGraspElbow,
     TaskTemplate,
@@ -65,6 +66,8 @@ class PickTask(TaskTemplate):
     """Pick config; every range is in the start frame (module doc for the axis reading)."""
 
     name = "pick"
+    feet: FeetStance | None = field(default_factory=FeetStance)
+    """Feet held at the nominal stance (``base.FeetStance``; None: the appendix's prompts alone)."""
     text: str = "a person picks an object with their right hand"
     num_frames: int = 120
     """6 s: the reach ends by frame 50 (2.5 s), the rest is grasp and lift."""

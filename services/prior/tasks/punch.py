@@ -21,7 +21,7 @@ from protos.tasks import (
     TaskInstance,
 )
 from services.prior.post_optimize import PostOptWeights
-from services.prior.tasks.base import TaskTemplate, frame_in, spec, uniform
+from services.prior.tasks.base import FeetStance, TaskTemplate, frame_in, spec, uniform
 
 __all__ = ["PunchTask", "StepPunchTask"]
 
@@ -31,6 +31,8 @@ class PunchTask(TaskTemplate):
     """Punch config; positions in the start frame."""
 
     name = "punch"
+    feet: FeetStance | None = field(default_factory=FeetStance)
+    """Feet held at the nominal stance (``base.FeetStance``; None: the appendix's prompts alone)."""
     text: str = "a person punches with the right wrist"
     num_frames: int = 160
     """8 s: the punch lands by frame 120, then the arm retracts."""
@@ -78,6 +80,8 @@ class StepPunchTask(PunchTask):
     """Step & Punch config: Punch with a target a step away; the feet may move."""
 
     name = "step_punch"
+    feet: FeetStance | None = None
+    """The feet step: no stance is held."""
     text: str = "a person steps forward and punches with the right wrist"
     num_frames: int = 180
     """9 s: the punch lands by frame 140."""

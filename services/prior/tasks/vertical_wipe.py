@@ -9,12 +9,12 @@ from p_start at t_g to p_start − p_offset at the last frame. The wall's face s
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from protos.tasks import FilterSpec, HandSchedule, KeypointTarget, Scene, SceneObject, TaskInstance
-from services.prior.tasks.base import TaskTemplate, frame_in, spec, uniform
+from services.prior.tasks.base import FeetStance, TaskTemplate, frame_in, spec, uniform
 
 __all__ = ["VerticalWipeTask"]
 
@@ -24,6 +24,8 @@ class VerticalWipeTask(TaskTemplate):
     """Vertical Wipe config; positions in the start frame."""
 
     name = "vertical_wipe"
+    feet: FeetStance | None = field(default_factory=FeetStance)
+    """Feet held at the nominal stance (``base.FeetStance``; None: the appendix's prompts alone)."""
     text: str = "a person wipes a vertical surface"
     num_frames: int = 120
     """6 s: the stroke starts by frame 40 (our choice)."""
