@@ -123,30 +123,37 @@ class PriorPipeline:
         Raw units make the step size a distance (m per step) whatever the feature statistics,
         and Adam's per-dim scaling copes with the root dims' leverage (a root velocity moves
         every later frame). With ``bone_weight`` > 0 the bone lengths of the estimate are held
-        (``guidance.bone_loss``), so the skeleton follows a dragged keypoint. Stops early once
-        every constrained entry is within ``tol``.
+        (``guidance.bone_loss``), so the skeleton follows a dragged keypoint. With ``tol`` > 0 a
+        row stops as soon as every one of its constrained entries is within ``tol`` (checked every
+        10 iterations) and leaves the computation, so one hard row does not keep a batch busy.
         """
         raw = self.denormalize(x).detach()
         bones0 = bone_lengths(decode_keypoints_torch(raw)).detach() if bone_weight > 0 else None
         m = torch.zeros_like(raw)
         v = torch.zeros_like(raw)
         w = hmask.to(raw.dtype)
+        rows = torch.arange(raw.shape[0])  # rows still being refined
         for i in range(iters):
+            r = raw[rows]
             with torch.enable_grad():
-                rg = raw.requires_grad_(True)
+                rg = r.requires_grad_(True)
                 kp = decode_keypoints_torch(rg)
-                d2 = ((kp - hint) ** 2).sum(-1) * w
+                d2 = ((kp - hint[rows]) ** 2).sum(-1) * w[rows]
                 loss = d2.sum()
                 if bones0 is not None:
-                    loss = loss + bone_weight * bone_loss(kp, bones0).sum()
+                    loss = loss + bone_weight * bone_loss(kp, bones0[rows]).sum()
                 (grad,) = torch.autograd.grad(loss, rg)
-            if tol > 0 and i % 10 == 0 and float(d2.max()) < tol * tol:
-                break
-            m = 0.9 * m + 0.1 * grad
-            v = 0.999 * v + 0.001 * grad * grad
+            if tol > 0 and i % 10 == 0:  # each row stops on its own once all its entries are within tol
+                open_ = d2.detach().flatten(1).amax(dim=1) >= tol * tol
+                if not bool(open_.any()):
+                    break
+                rows, r, grad = rows[open_], r[open_], grad[open_]
+            mi = 0.9 * m[rows] + 0.1 * grad
+            vi = 0.999 * v[rows] + 0.001 * grad * grad
+            m[rows], v[rows] = mi, vi
             step = lr * (0.5 * (1 + math.cos(math.pi * i / max(iters, 1))) * 0.9 + 0.1)
-            raw = raw.detach() - step * (m / (1 - 0.9 ** (i + 1))) / (
-                (v / (1 - 0.999 ** (i + 1))).sqrt() + 1e-8
+            raw[rows] = r.detach() - step * (mi / (1 - 0.9 ** (i + 1))) / (
+                (vi / (1 - 0.999 ** (i + 1))).sqrt() + 1e-8
             )
         return ((raw.detach() - self.mean) / self.std).detach()
 

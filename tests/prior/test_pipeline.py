@@ -131,3 +131,23 @@ def test_bone_term_keeps_the_forearm_when_the_wrist_is_dragged(tiny_checkpoint: 
         lengths = bone_lengths(out.keypoints)[:, :, forearm]  # (B, N)
         stretch[w] = float((lengths[:, 30] / lengths.median(dim=1).values - 1).abs().mean())
     assert stretch[1.0] < 0.5 * stretch[0.0], stretch
+
+
+def test_x0_refinement_stops_each_row_on_its_own(tiny_checkpoint: Path) -> None:
+    """A row that meets its constraints leaves the refinement: batched = alone, for that row."""
+    pipe = load_pipeline(tiny_checkpoint)
+    x = torch.randn(2, 40, pipe.mean.numel(), generator=torch.Generator().manual_seed(0))
+    kp0 = embodiment.FEATURE_KEYPOINT_NAMES.index("pelvis")
+    from protos.motion import decode_keypoints_torch
+
+    start = decode_keypoints_torch(pipe.denormalize(x))[:, 10, kp0]
+    hint = torch.zeros(2, 40, 22, 3)
+    mask = torch.zeros(2, 40, 22, dtype=torch.bool)
+    hint[0, 10, kp0] = start[0] + torch.tensor([0.02, 0.0, 0.0])  # easy: 2 cm away
+    hint[1, 10, kp0] = start[1] + torch.tensor([1.5, 0.0, 0.0])  # hard: 1.5 m away
+    mask[:, 10, kp0] = True
+    both = pipe._guide_x0(x, hint, mask, 200, 0.01, tol=0.01, bone_weight=1.0)
+    alone = pipe._guide_x0(x[:1], hint[:1], mask[:1], 200, 0.01, tol=0.01, bone_weight=1.0)
+    assert torch.equal(both[:1], alone)
+    err = (decode_keypoints_torch(pipe.denormalize(both))[:, 10, kp0] - hint[:, 10, kp0]).norm(dim=-1)
+    assert float(err[0]) < 0.01
