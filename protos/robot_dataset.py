@@ -30,6 +30,23 @@ key                 shape, dtype    content
 ``splits``          (W,), str       ``train`` / ``val`` / ``test`` ("" in item results)
 ``meta``            (), str         JSON object (item results: what produced them)
 =================== =============== ====================================================
+
+Optional columns (packs written before them still read; every window then has no source):
+
+==================== =============== ===================================================
+key                  shape, dtype    content
+==================== =============== ===================================================
+``source_keypoints`` (ΣF, 22, 3) f32 the source human's SMPL-22 joints
+                                     (``protos.human.HUMAN_JOINT_NAMES``) at the human's own
+                                     scale, aligned frame-for-frame with the robot frames,
+                                     in the window's start frame divided by the retarget
+                                     scale: ``source_keypoints × retarget_scale`` ≈ the
+                                     robot keypoints; zeros where ``has_source`` is False
+``has_source``       (W,), bool      whether window w has source keypoints (False for
+                                     robot-native ``g1`` sources)
+``retarget_scale``   (W,), f32       human → robot length scale of the retargeting (0
+                                     without a source)
+==================== =============== ===================================================
 """
 
 from __future__ import annotations
@@ -90,6 +107,21 @@ class WindowPack:
         """(N_i, 263) features of window ``i``."""
         a = int(self.arrays["feature_offsets"][i])
         return self.arrays["features"][a : a + int(self.arrays["lengths"][i])]
+
+    def has_source(self, i: int) -> bool:
+        """Whether window ``i`` has source human keypoints (False for packs without the columns)."""
+        return "has_source" in self.arrays and bool(self.arrays["has_source"][i])
+
+    def source_keypoints(self, i: int) -> np.ndarray | None:
+        """(N_i + 1, 22, 3) source human joints of window ``i`` (module doc), or None."""
+        if not self.has_source(i):
+            return None
+        a = int(self.arrays["frame_offsets"][i])
+        return self.arrays["source_keypoints"][a : a + int(self.arrays["frame_lengths"][i])]
+
+    def retarget_scale(self, i: int) -> float | None:
+        """Human → robot scale of window ``i``, or None without a source."""
+        return float(self.arrays["retarget_scale"][i]) if self.has_source(i) else None
 
     def texts(self, i: int) -> tuple[TextSpan, ...]:
         """Texts of window ``i``."""
@@ -165,6 +197,10 @@ class RobotSpaceSample:
         source_id: ``<format>:<relative path>``.
         split: ``train``, ``val`` or ``test``.
         weight: Sampling weight of the window's source.
+        source_keypoints: (N + 1, 22, 3) float32 source human joints aligned with ``trajectory``
+            (module doc: human scale, start frame / retarget scale), or None (robot-native source,
+            or a pack written before the column existed).
+        retarget_scale: Human → robot length scale, or None without a source.
     """
 
     features: np.ndarray
@@ -176,6 +212,8 @@ class RobotSpaceSample:
     source_id: str
     split: str
     weight: float
+    source_keypoints: np.ndarray | None = None
+    retarget_scale: float | None = None
 
 
 class RobotSpaceDataset:
@@ -229,6 +267,8 @@ class RobotSpaceDataset:
             source_id=str(a["source_ids"][j]),
             split=str(a["splits"][j]),
             weight=float(a["weights"][j]),
+            source_keypoints=pack.source_keypoints(j),
+            retarget_scale=pack.retarget_scale(j),
         )
 
     def __iter__(self) -> Iterator[RobotSpaceSample]:

@@ -66,6 +66,7 @@ CODE_MODULES: tuple[str, ...] = (
     "protos.human",
     "protos.trajectory",
     "services.common.kinematics.costs",
+    "services.common.kinematics.retarget",
     "services.common.kinematics.keypoints",
     "services.common.kinematics.robot",
     "services.common.kinematics.solver",
@@ -192,6 +193,8 @@ class ClipResult:
     """Pre-retargeting rejections (keywords, too short)."""
     error: ItemFailure | None = None
     """Why it failed."""
+    source: HumanClip | None = None
+    """The human clip it was retargeted from (None for robot-native formats)."""
 
 
 def _names(base: str, count: int) -> list[str]:
@@ -268,11 +271,11 @@ def convert_file(
             results[k] = ClipResult(name, traj, robot_metrics(traj))
     if todo and kind == "human":
         done = _retarget(retargeter(), [c for _, c in todo], spec)
-        for (k, _), r in zip(todo, done, strict=True):
+        for (k, human), r in zip(todo, done, strict=True):
             if r.trajectory is not None:
                 traj = dataclasses.replace(r.trajectory, meta={**r.trajectory.meta, **meta})
                 r = dataclasses.replace(r, trajectory=traj)
-            results[k] = r
+            results[k] = dataclasses.replace(r, source=human)
     return [r for r in results if r is not None]
 
 
@@ -352,7 +355,7 @@ def run_item(
         ws: list[Window] = []
         if r.trajectory is not None:
             try:
-                ws = process_trajectory(r.trajectory, clip_id, processing)
+                ws = process_trajectory(r.trajectory, clip_id, processing, source=r.source)
             except InvalidInput as exc:  # too short once resampled, or non-finite features
                 if exc.field == "too_short":
                     rejections.append(

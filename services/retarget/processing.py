@@ -26,11 +26,11 @@ import numpy as np
 
 from protos.api_retarget import ProcessingOptions
 from protos.errors import InvalidInput
-from protos.human import TextSpan
+from protos.human import HumanClip, TextSpan
 from protos.motion import FEATURE_FPS, MAX_FRAMES
 from protos.trajectory import RobotTrajectory
 from services.common.kinematics.keypoints import frame_poses
-from services.common.motion_features import encode_trajectory, to_start_frame
+from services.common.motion_features import encode_trajectory, smpl22_positions, to_start_frame
 
 __all__ = [
     "ENCODE_FRAMES",
@@ -42,6 +42,7 @@ __all__ = [
     "process_trajectory",
     "retime_texts",
     "slice_trajectory",
+    "source_frames",
     "trajectory_texts",
     "window_starts",
 ]
@@ -64,6 +65,10 @@ class Window:
         features: (N, 263) float32 features, N ≤ ``window_frames``.
         trajectory: N + 1 frames at 20 fps in the window's start frame.
         texts: Texts re-timed to the window (start at 0 s).
+        source_keypoints: (N + 1, 22, 3) the source human's SMPL-22 joints aligned with
+            ``trajectory``, at human scale, in the window's start frame divided by
+            ``retarget_scale`` (``protos.robot_dataset``); None for robot-native sources.
+        retarget_scale: Human → robot length scale of the clip, or None.
     """
 
     clip_id: str
@@ -72,6 +77,8 @@ class Window:
     features: np.ndarray
     trajectory: RobotTrajectory
     texts: tuple[TextSpan, ...]
+    source_keypoints: np.ndarray | None = None
+    retarget_scale: float | None = None
 
     @property
     def window_id(self) -> str:
@@ -207,11 +214,36 @@ def retime_texts(
     return tuple(out)
 
 
+def source_frames(source: HumanClip, frames: int) -> np.ndarray | None:
+    """The source's SMPL-22 joints at 20 fps, ``frames`` long (world frame, human scale), or None.
+
+    The retargeted trajectory and its source span the same time from t = 0, so frame k of both at
+    20 fps is time k / 20; a last frame lost to rounding is repeated. None when the source lacks
+    SMPL joints that cannot be filled (``motion_features.smpl22_positions``).
+    """
+    clip = source.resample(FEATURE_FPS) if not math.isclose(source.fps, FEATURE_FPS) else source
+    pos = smpl22_positions(clip.joint_names, clip.positions)
+    if pos is None:
+        return None
+    idx = np.minimum(np.arange(frames), clip.num_frames - 1)
+    return pos[idx]
+
+
+def _source_window(
+    human: np.ndarray, start: int, stop: int, yaw: float, origin: np.ndarray, scale: float
+) -> np.ndarray:
+    """Human joints of frames ``[start, stop)`` moved with the robot window's start frame, ÷ scale."""
+    c, s = np.cos(-yaw), np.sin(-yaw)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return ((human[start:stop] - origin / scale) @ R.T).astype(np.float32)
+
+
 def process_trajectory(
     traj: RobotTrajectory,
     clip_id: str,
     options: ProcessingOptions | None = None,
     texts: Sequence[TextSpan] | None = None,
+    source: HumanClip | None = None,
 ) -> list[Window]:
     """Cut a trajectory into canonicalised, encoded training windows (module doc).
 
@@ -220,6 +252,8 @@ def process_trajectory(
         clip_id: Id given to the windows (``<source id>/<clip name>``).
         options: Windowing; defaults to ``ProcessingOptions()``.
         texts: The clip's texts; default ``trajectory_texts(traj)``.
+        source: The human clip ``traj`` was retargeted from (its scale is
+            ``traj.meta["retarget_scale"]``); its SMPL-22 joints are kept per window.
 
     Returns:
         The windows in time order.
@@ -238,6 +272,10 @@ def process_trajectory(
             f"need at least {options.min_frames}",
         )
     clip = traj.resample(FEATURE_FPS) if not math.isclose(traj.fps, FEATURE_FPS) else traj
+    human = source_frames(source, clip.num_frames) if source is not None else None
+    scale = float(traj.meta.get("retarget_scale", 0.0)) if isinstance(traj.meta, Mapping) else 0.0
+    if not scale > 0:
+        human = None
     windows = []
     for k, start in enumerate(window_starts(clip.num_frames, options.window_frames, options.overlap_frames)):
         stop = min(clip.num_frames, start + options.window_frames + 1)
@@ -254,5 +292,17 @@ def process_trajectory(
         features, yaw, origin = encode_window(piece)
         if not np.isfinite(features).all():
             raise InvalidInput("features", f"{clip_id} window {k}: non-finite features")
-        windows.append(Window(clip_id, k, start, features, to_start_frame(piece, yaw, origin), spans_k))
+        src = None if human is None else _source_window(human, start, stop, yaw, origin, scale)
+        windows.append(
+            Window(
+                clip_id,
+                k,
+                start,
+                features,
+                to_start_frame(piece, yaw, origin),
+                spans_k,
+                src,
+                scale if src is not None else None,
+            )
+        )
     return windows

@@ -13,24 +13,22 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import jax.numpy as jnp
 import numpy as np
 
 from protos import embodiment as emb
 from protos.human import REQUIRED_HUMAN_JOINTS, HumanClip
 from protos.metrics import foot_skating_ratio, joint_limit_violations, joint_velocity_violations
-from protos.rotations import mat_to_quat_np, rot_z_np
+from protos.rotations import mat_to_quat_np
 from protos.trajectory import RobotTrajectory
-from services.common.kinematics import solver
+from services.common.kinematics import retarget as shared
 from services.common.kinematics.keypoints import frame_poses
-from services.retarget.config import CHAIN_PAIRS, RetargetConfig
+from services.retarget.config import RetargetConfig
 
 __all__ = ["RetargetMetrics", "RetargetResult", "Retargeter", "source_contacts"]
 
 log = logging.getLogger(__name__)
 
-_ROBOT_FRAMES = tuple(f for _, f in emb.RETARGET_CORRESPONDENCES)
-_PAIRS = tuple((REQUIRED_HUMAN_JOINTS.index(a), REQUIRED_HUMAN_JOINTS.index(b)) for a, b in CHAIN_PAIRS)
+_ROBOT_FRAMES = shared.RETARGET_FRAMES
 _SOLE = np.array([emb.FOOT_SOLE_POINTS["heel"], emb.FOOT_SOLE_POINTS["toe"]])
 
 
@@ -78,15 +76,10 @@ def source_contacts(clip: HumanClip, config: RetargetConfig) -> np.ndarray:
     Heights are taken relative to the point's lowest height in the clip, so an ankle joint that
     never goes below ~8 cm still reads as "on the floor" when the foot is flat.
     """
-    cols = []
-    for side in ("left", "right"):
-        name = f"{side}_toe" if f"{side}_toe" in clip.joint_names else f"{side}_ankle"
-        p = clip.joints([name])[:, 0]
-        h = p[:, 2] - p[:, 2].min()
-        v = np.linalg.norm(np.diff(p[:, :2], axis=0), axis=-1) * clip.fps
-        v = np.concatenate([v, v[-1:]])
-        cols.append((h < config.contact_height_m) & (v < config.contact_speed_mps))
-    return np.stack(cols, axis=1).astype(np.float32)
+    names = [f"{s}_toe" if f"{s}_toe" in clip.joint_names else f"{s}_ankle" for s in ("left", "right")]
+    return shared.foot_contacts(
+        clip.joints(names), clip.fps, config.contact_height_m, config.contact_speed_mps
+    )
 
 
 @dataclass
@@ -154,32 +147,10 @@ class Retargeter:
                     slots.append(w.clip)
                 scale_index[b] = slots.index(w.clip)
                 log_s0[scale_index[b]] = math.log(scales[w.clip])
-        left = (target[:, :, 1] - target[:, :, 2]) + (target[:, :, 7] - target[:, :, 8])
-        yaw = np.arctan2(-left[..., 0], left[..., 1])
-        s0 = np.exp(log_s0[scale_index])[:, None, None]
-        problem = solver.TrackingProblem(
-            target=jnp.asarray(target),
-            keypoint_weight=jnp.ones((B, K), jnp.float32),
-            mask=jnp.asarray(mask),
-            contact=jnp.asarray(contact),
-            log_scale0=jnp.asarray(log_s0),
-            scale_index=jnp.asarray(scale_index),
-            root_rot0=jnp.asarray(rot_z_np(yaw), jnp.float32),
-            q_nominal=jnp.asarray(self._q_nominal, jnp.float32),
-            fps=jnp.asarray(cfg.fps, jnp.float32),
-            frames=_ROBOT_FRAMES,
-            pairs=_PAIRS,
+        out = shared.solve_retarget(
+            target, mask, contact, log_s0, scale_index, self._q_nominal, cfg.fps, cfg.weights, cfg.solver
         )
-        init = solver.TrackingVars(
-            q=jnp.tile(jnp.asarray(self._q_nominal, jnp.float32), (B, L, 1)),
-            root_pos=jnp.asarray(target[:, :, 0] * s0, jnp.float32),
-            root_rotvec=jnp.zeros((B, L, 3), jnp.float32),
-            log_scale=jnp.asarray(log_s0),
-        )
-        out, _ = solver.solve(problem, init, cfg.weights, cfg.solver)
-        rot = solver.root_rotation(problem, out)
-        s = np.exp(np.asarray(out.log_scale))[scale_index]
-        return np.asarray(out.q, np.float64), np.asarray(out.root_pos, np.float64), rot, s
+        return out.q, out.root_pos, out.root_rot, out.scale
 
     def retarget(self, clips: Sequence[HumanClip]) -> list[RetargetResult]:
         """Retarget clips (any lengths ≥ 2 frames) to G1 trajectories at ``config.fps``."""

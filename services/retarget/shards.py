@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from protos.human import HUMAN_JOINT_NAMES
 from protos.motion import FEATURE_DIM, FEATURE_FPS
 from protos.robot_dataset import PACK_SCHEMA, WindowPack, read_pack, read_pack_meta, texts_json
 from services.retarget.processing import Window
@@ -22,6 +23,26 @@ _TRAJ_KEYS = ("root_pos", "root_quat", "joint_pos", "object_pose")
 
 def _str_array(values: Sequence[str]) -> np.ndarray:
     return np.array(list(values), dtype=str) if len(values) else np.zeros(0, dtype="<U1")
+
+
+def _source_columns(windows: Sequence[Window]) -> dict[str, np.ndarray]:
+    """The optional source-human columns (``protos.robot_dataset``): keypoints, flags, scales."""
+    J = len(HUMAN_JOINT_NAMES)
+    kps = [
+        w.source_keypoints if w.source_keypoints is not None else np.zeros((w.length + 1, J, 3))
+        for w in windows
+    ]
+    return {
+        "source_keypoints": (np.concatenate(kps) if kps else np.zeros((0, J, 3))).astype(np.float32),
+        "has_source": np.array([w.source_keypoints is not None for w in windows], dtype=bool),
+        "retarget_scale": np.array(
+            [
+                w.retarget_scale if w.source_keypoints is not None and w.retarget_scale else 0.0
+                for w in windows
+            ],
+            dtype=np.float32,
+        ),
+    }
 
 
 def write_pack(
@@ -85,6 +106,7 @@ def write_pack(
     }
     for key in _TRAJ_KEYS:
         arrays[key] = (np.concatenate(traj[key]) if W else np.zeros((0, empty[key]))).astype(np.float32)
+    arrays |= _source_columns(windows)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -109,4 +131,6 @@ def window_from_pack(pack: WindowPack, i: int) -> Window:
         features=pack.features(i),
         trajectory=pack.trajectory(i),
         texts=pack.texts(i),
+        source_keypoints=pack.source_keypoints(i),
+        retarget_scale=pack.retarget_scale(i),
     )
