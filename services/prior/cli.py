@@ -75,7 +75,124 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", type=Path, required=True, help="directory for sample_XX.npz + samples.json")
     s.set_defaults(func=_sample)
     _add_eval(ps)
+    _add_baseline(ps)
     _add_bench(sub)
+
+
+def _add_baseline(ps: argparse._SubParsersAction) -> None:
+    """Add ``prior baseline-calib`` (services.prior.baseline_calib, docs/prior.md)."""
+    b = ps.add_parser(
+        "baseline-calib", help="prompt calibration with a human-space model vs the robot-space prior"
+    )
+    b.add_argument("--checkpoint", type=Path, required=True, help="robot-space prior checkpoint")
+    b.add_argument(
+        "--human-checkpoint", type=Path, help="human-space checkpoint (trained into with --train-human)"
+    )
+    b.add_argument(
+        "--train-human",
+        action="store_true",
+        help="train (or resume) the human-space model first, into --human-checkpoint or <out stem>_human",
+    )
+    b.add_argument("--human-preset", default="demo", help="training preset of --train-human (default demo)")
+    b.add_argument("--human-steps", type=int, help="override the preset's steps")
+    b.add_argument("--dataset", type=Path, required=True, help="robot-space dataset with source keypoints")
+    b.add_argument(
+        "--evaluator", type=Path, help="evaluator directory (default <out stem>_evaluator, trained if absent)"
+    )
+    b.add_argument("--task", default="pick", help="task template whose prompts are used (default pick)")
+    b.add_argument("--num-prompts", type=int, default=16)
+    b.add_argument("--num-frames", type=int, help="clip length at 20 fps (default: the task's)")
+    b.add_argument(
+        "--scales", default="", help="comma-separated prompt scale factors (default height ratio × 0.85…1.15)"
+    )
+    b.add_argument("--preset", default="fast", help="guidance preset of both models (default fast)")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--batch-size", type=int, default=8, help="clips per retargeting / F_post solve")
+    b.add_argument("--retarget-iterations", type=int, help="override the retargeting solver's iterations")
+    b.add_argument("--f-post-iterations", type=int, help="override F_post's iterations")
+    b.add_argument("--post-opt-iterations", type=int, help="override the post-optimisation's iterations")
+    b.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    b.add_argument("--out", type=Path, required=True, help="report .json (a .md table is written beside it)")
+    b.set_defaults(func=_baseline)
+
+
+def _parse_scales(text: str) -> tuple[float, ...]:
+    try:
+        scales = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise InvalidInput("--scales", f"expected comma-separated numbers, got {text!r}") from None
+    if text.strip() and not scales:
+        raise InvalidInput("--scales", f"expected comma-separated numbers, got {text!r}")
+    return scales
+
+
+def _baseline(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from services.prior.baseline_calib import CalibConfig
+
+    cfg = CalibConfig(
+        task=args.task,
+        num_prompts=args.num_prompts,
+        num_frames=args.num_frames,
+        scales=_parse_scales(args.scales),
+        preset=args.preset,
+        seed=args.seed,
+        batch_size=args.batch_size,
+        retarget_iterations=args.retarget_iterations,
+        f_post_iterations=args.f_post_iterations,
+        post_opt_iterations=args.post_opt_iterations,
+    )
+    cfg.validate()
+    if args.threads is not None and args.threads < 1:
+        raise InvalidInput("--threads", f"must be >= 1, got {args.threads}")
+    if not (args.checkpoint / "config.json").is_file():
+        raise InvalidInput("--checkpoint", f"{args.checkpoint} is not a prior checkpoint (no config.json)")
+    if args.human_checkpoint is None and not args.train_human:
+        raise InvalidInput("--human-checkpoint", "give a human-space checkpoint, or --train-human")
+    import torch
+
+    from services.prior import baseline_calib as bc
+    from services.prior.evaluator import load_windows
+    from services.prior.train import TRAIN_PRESETS
+
+    torch.set_num_threads(args.threads)
+    human_ck = args.human_checkpoint or args.out.with_name(args.out.stem + "_human")
+    if args.train_human:
+        if args.human_preset not in TRAIN_PRESETS:
+            raise InvalidInput(
+                "--human-preset", f"unknown preset {args.human_preset!r}; choose from {sorted(TRAIN_PRESETS)}"
+            )
+        if args.human_steps is not None and args.human_steps < 1:
+            raise InvalidInput("--human-steps", f"must be >= 1, got {args.human_steps}")
+        tcfg = replace(TRAIN_PRESETS[args.human_preset], seed=args.seed, threads=args.threads)
+        if args.human_steps is not None:
+            tcfg = replace(tcfg, steps=args.human_steps)
+        bc.train_human_model(bc.load_human_data(args.dataset), human_ck, tcfg, args.dataset)
+    human_meta = bc.read_human_meta(human_ck)
+    windows = load_windows(args.dataset, None)
+    evaluator, trained = args.evaluator, False
+    if evaluator is None:
+        evaluator = args.out.with_name(args.out.stem + "_evaluator")
+        if not (evaluator / "config.json").is_file():
+            _fit_evaluator(args.dataset, "train", evaluator, {"seed": args.seed})
+            trained = True
+    report = bc.run_files(
+        args.checkpoint,
+        human_ck,
+        evaluator,
+        [w.features for w in windows],
+        float(human_meta["retarget_scale"]),
+        cfg,
+        args.out,
+        meta={
+            "dataset": str(args.dataset),
+            "human_model": human_meta,
+            "evaluator_trained_here": trained,
+        },
+    )
+    print(bc.report_markdown(report))
+    return 0
 
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:

@@ -1,0 +1,623 @@
+"""Prompt calibration vs pre-retargeting (paper §"Inference-Time Prompt Calibration vs. Pre-retargeting").
+
+The baseline keeps a *human-space* motion model and calibrates the prompt instead of retargeting
+the data first: for each task prompt (robot-space constraints in the start frame, from a task
+template) and each scale factor f of a grid, the human model is sampled with every constraint
+multiplied by f; each candidate human clip is retargeted to the G1 with the shared solver
+(``services.common.kinematics.retarget``: the 13 correspondences, the retarget service's weights,
+the fixed human → robot scale of the training subjects); the candidate whose robot keypoints (FK)
+are closest to the robot-space constraints is kept and screened by the task's post-optimisation
+and filters (``services.prior.tasks.pipeline.screen``). The comparison is our robot-space prior on
+the same prompts and seeds (fast preset, F_post, the same screening).
+
+The human model is the prior's model and training loop unchanged, trained on the source human
+keypoints of a robot-space dataset (``protos.robot_dataset`` ``source_keypoints``) encoded by
+``services.common.motion_features.encode_human_features`` with their own mean/std. Its checkpoint
+directory holds ``human_space.json`` (dataset, retarget scale) beside the usual files.
+
+Metrics per method (docs/prior.md): FID of the kept trajectories' robot features against every
+window of the dataset (the robot-space evaluator, ``services.prior.eval_model``), Control L2 (m,
+robot keypoints by FK vs the constraints, before post-optimisation), valid-trajectory % (kept
+trajectories passing every filter), samples drawn per valid trajectory, and wall time.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protos import embodiment as emb
+from protos.errors import InvalidInput
+from protos.human import REQUIRED_HUMAN_JOINTS
+from protos.motion import MAX_FRAMES, feature_statistics
+from services.common.motion_features import encode_human_features
+from services.prior.data import MotionClip
+
+__all__ = [
+    "HUMAN_META",
+    "REPORT_SCHEMA",
+    "SCALE_GRID",
+    "CalibConfig",
+    "HumanData",
+    "control_l2",
+    "default_scales",
+    "load_human_data",
+    "read_human_meta",
+    "report_markdown",
+    "retarget_human",
+    "run_baseline",
+    "run_files",
+    "train_human_model",
+]
+
+log = logging.getLogger(__name__)
+
+HUMAN_META = "human_space.json"
+"""File in a human-space checkpoint directory: what it was trained on and its retarget scale."""
+REPORT_SCHEMA = "dreamctl.prior_baseline_calib/1"
+"""``schema`` of the report."""
+SCALE_GRID: tuple[float, ...] = (0.85, 0.925, 1.0, 1.075, 1.15)
+"""Default search grid, as multiples of the human/robot height ratio (±15 % in 7.5 % steps)."""
+_HUMAN_IDX = [emb.FEATURE_KEYPOINT_NAMES.index(n) for n in REQUIRED_HUMAN_JOINTS]
+_FEATURE_FRAMES = tuple(f for _, f in emb.FEATURE_KEYPOINTS)
+
+
+@dataclass(frozen=True)
+class HumanData:
+    """Human-space training data of a robot-space dataset.
+
+    Attributes:
+        clips: Human features (``encode_human_features``) and captions of every window with a source.
+        mean: (263,) feature mean.
+        std: (263,) feature std (per-group averaged, ``protos.motion.feature_statistics``).
+        retarget_scale: Median human → robot length scale of those windows.
+    """
+
+    clips: list[MotionClip]
+    mean: np.ndarray
+    std: np.ndarray
+    retarget_scale: float
+
+    @property
+    def subject_height_m(self) -> float:
+        """The training subjects' height implied by the scale: robot height / scale."""
+        return emb.ROBOT_HEIGHT_M / self.retarget_scale
+
+
+def load_human_data(dataset: Path, split: str | None = "train") -> HumanData:
+    """Human features of a dataset's windows that have source keypoints.
+
+    Raises:
+        InvalidInput: No dataset there, or none of its windows has source keypoints (field ``--dataset``).
+    """
+    from protos.robot_dataset import RobotSpaceDataset
+
+    if not (Path(dataset) / "manifest.json").is_file():
+        raise InvalidInput("--dataset", f"{dataset} is not a robot-space dataset (no manifest.json)")
+    clips, scales = [], []
+    for s in RobotSpaceDataset(dataset, split=split):
+        if s.source_keypoints is None or s.retarget_scale is None:
+            continue
+        feats = encode_human_features(s.source_keypoints[: s.length + 1])
+        clips.append(MotionClip(feats, tuple(dict.fromkeys(t.text for t in s.texts if t.text))))
+        scales.append(s.retarget_scale)
+    if not clips:
+        raise InvalidInput(
+            "--dataset", f"{dataset} has no {split or 'any'} windows with source keypoints (rebuild it)"
+        )
+    mean, std = feature_statistics([c.features for c in clips])
+    return HumanData(clips, mean, std, float(np.median(scales)))
+
+
+def train_human_model(
+    data: HumanData, out: Path, config: Any, dataset: Path | None = None, progress: bool = True
+) -> Path:
+    """Train the prior's model on human features (``services.prior.train.train`` unchanged).
+
+    Args:
+        data: ``load_human_data``'s result.
+        out: Checkpoint directory (resumed if present).
+        config: A ``services.prior.train.TrainConfig``.
+        dataset: Recorded in ``human_space.json``.
+        progress: Show a progress bar.
+
+    Returns:
+        ``out``, with ``human_space.json`` written.
+    """
+    from services.prior.train import train
+
+    out = Path(out)
+    train(out, {"human": data.clips}, {"human": 1.0}, data.mean, data.std, config, progress=progress)
+    meta = {
+        "space": "human",
+        "dataset": str(dataset) if dataset is not None else None,
+        "windows": len(data.clips),
+        "retarget_scale": data.retarget_scale,
+        "subject_height_m": data.subject_height_m,
+        "train": asdict(config),
+    }
+    (out / HUMAN_META).write_text(json.dumps(meta, indent=2))
+    return out
+
+
+def read_human_meta(checkpoint: Path) -> dict[str, Any]:
+    """``human_space.json`` of a human-space checkpoint.
+
+    Raises:
+        InvalidInput: Not a human-space checkpoint (field ``--human-checkpoint``).
+    """
+    path = Path(checkpoint) / HUMAN_META
+    if not (Path(checkpoint) / "config.json").is_file() or not path.is_file():
+        raise InvalidInput(
+            "--human-checkpoint", f"{checkpoint} is not a human-space checkpoint (no {HUMAN_META})"
+        )
+    meta: dict[str, Any] = json.loads(path.read_text())
+    return meta
+
+
+@dataclass(frozen=True)
+class CalibConfig:
+    """Options of a baseline run (stored in the report)."""
+
+    task: str = "pick"
+    """Task template whose prompts are used (``services.prior.tasks.TASKS``)."""
+    num_prompts: int = 16
+    """Task instances drawn (prompt p uses the template's ``sample(seed + p)``)."""
+    num_frames: int | None = None
+    """Clip length at 20 fps; None: the template's."""
+    scales: tuple[float, ...] = ()
+    """Prompt scale factors (human / robot); empty: the height ratio × ``SCALE_GRID``."""
+    preset: str = "fast"
+    """Guidance preset of both models (``services.prior.guidance.PRESETS``)."""
+    seed: int = 0
+    """Seeds the prompts and the sampling noise (prompt p: ``seed + p``, both methods)."""
+    batch_size: int = 8
+    """Clips per retargeting / F_post solve (padded; one compilation)."""
+    retarget_iterations: int | None = None
+    """Override the retargeting solver's Adam iterations (tests); None: the shared default."""
+    f_post_iterations: int | None = None
+    """Override F_post's iterations (tests); None: ``PostConfig``'s."""
+    post_opt_iterations: int | None = None
+    """Override the post-optimisation's iterations (tests); None: ``PostOptConfig``'s."""
+
+    def validate(self) -> None:
+        """Raise ``InvalidInput`` naming the CLI flag of a bad value."""
+        from services.prior.guidance import PRESETS
+        from services.prior.tasks import TASKS
+
+        if self.task not in TASKS:
+            raise InvalidInput("--task", f"unknown task {self.task!r}; known: {', '.join(TASKS)}")
+        task = TASKS[self.task]
+        if self.num_frames is not None and not task.min_num_frames <= self.num_frames <= MAX_FRAMES:
+            raise InvalidInput(
+                "--num-frames",
+                f"{self.task} needs {task.min_num_frames} to {MAX_FRAMES} frames, got {self.num_frames}",
+            )
+        if not 1 <= self.num_prompts <= 1000:
+            raise InvalidInput("--num-prompts", f"must be in [1, 1000], got {self.num_prompts}")
+        if any(not (np.isfinite(s) and 0.2 <= s <= 5.0) for s in self.scales):
+            raise InvalidInput("--scales", f"factors must be finite and in [0.2, 5], got {list(self.scales)}")
+        if self.preset not in PRESETS:
+            raise InvalidInput("--preset", f"unknown preset {self.preset!r}; choose from {sorted(PRESETS)}")
+        if self.batch_size < 1:
+            raise InvalidInput("--batch-size", f"must be >= 1, got {self.batch_size}")
+        for name in ("retarget_iterations", "f_post_iterations", "post_opt_iterations"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise InvalidInput(f"--{name.replace('_', '-')}", f"must be >= 1, got {value}")
+
+
+def default_scales(retarget_scale: float, grid: Sequence[float] = SCALE_GRID) -> tuple[float, ...]:
+    """The search grid around the height ratio subject height / robot height = 1 / retarget scale."""
+    return tuple(round(g / retarget_scale, 4) for g in grid)
+
+
+def control_l2(keypoints: np.ndarray, hint: np.ndarray, mask: np.ndarray) -> float:
+    """Mean L2 distance (m) over constrained entries: (N, 22, 3) keypoints, targets, (N, 22) mask."""
+    d = np.linalg.norm(np.asarray(keypoints) - np.asarray(hint), axis=-1)
+    m = np.asarray(mask, bool)
+    return float(d[m].mean()) if m.any() else 0.0
+
+
+def robot_keypoints(traj: Any) -> np.ndarray:
+    """(N, 22, 3) feature keypoints of a RobotTrajectory by FK, in its frame."""
+    from services.common.kinematics.keypoints import frame_poses
+
+    pos, _ = frame_poses(_FEATURE_FRAMES, traj.root_pos, traj.root_quat, traj.joint_pos)
+    return np.asarray(pos)
+
+
+def retarget_human(
+    keypoints: np.ndarray,
+    retarget_scale: float,
+    texts: Sequence[str],
+    batch_size: int = 8,
+    iterations: int | None = None,
+) -> list[Any]:
+    """Retarget generated human clips (start frame, human scale) to G1 trajectories at 20 fps.
+
+    The 13 retargeting joints are tracked with the shared weights and solver
+    (``services.common.kinematics.retarget``), the scale starting at ``retarget_scale`` (the
+    training subjects'), source contacts from the ankles (``retarget.foot_contacts``), batches of
+    ``batch_size`` clips padded to one shape.
+
+    Args:
+        keypoints: (B, N, 22, 3) decoded human keypoints, m.
+        retarget_scale: Human → robot length scale.
+        texts: (B,) prompts stored in the trajectories.
+        batch_size: Clips per solve.
+        iterations: Override the solver's Adam iterations.
+
+    Returns:
+        One RobotTrajectory per clip (20 fps, the clip's start frame scaled to the robot).
+    """
+    from protos.motion import FEATURE_FPS
+    from protos.rotations import mat_to_quat_np
+    from protos.trajectory import RobotTrajectory
+    from services.common.kinematics import retarget as shared
+
+    kp = np.asarray(keypoints, np.float64)
+    B, N = kp.shape[:2]
+    g = emb.g1()
+    options = shared.default_solver_options()
+    if iterations is not None:
+        options = replace(options, iterations=iterations)
+    q_nominal = g.lock_waist(g.default_pos) if options.lock_waist else g.default_pos
+    ankles = [emb.FEATURE_KEYPOINT_NAMES.index(n) for n in ("left_ankle", "right_ankle")]
+    out: list[Any] = []
+    for start in range(0, B, batch_size):
+        rows = list(range(start, min(B, start + batch_size)))
+        pad = rows + [rows[0]] * (batch_size - len(rows))
+        target = kp[pad][:, :, _HUMAN_IDX]
+        contact = np.stack([shared.foot_contacts(kp[r][:, ankles], FEATURE_FPS) for r in pad])
+        mask = np.zeros((batch_size, N), np.float32)
+        mask[: len(rows)] = 1.0
+        sol = shared.solve_retarget(
+            target,
+            mask,
+            contact,
+            np.full(batch_size, np.log(retarget_scale), np.float32),
+            np.arange(batch_size),
+            q_nominal,
+            FEATURE_FPS,
+            options=options,
+        )
+        for i, r in enumerate(rows):
+            out.append(
+                RobotTrajectory(
+                    fps=FEATURE_FPS,
+                    root_pos=sol.root_pos[i],
+                    root_quat=mat_to_quat_np(sol.root_rot[i]),
+                    joint_pos=np.clip(sol.q[i], g.pos_lower, g.pos_upper),
+                    text=texts[r],
+                    source="dreamctl.prior.baseline_calib",
+                    meta={"frame": "start", "retarget_scale": float(sol.scale[i])},
+                )
+            )
+    return out
+
+
+@dataclass
+class _Method:
+    """What one method produced: a kept trajectory per prompt and how it got there."""
+
+    trajectories: list[Any]
+    control_l2: list[float]
+    drawn: int
+    generate_s: float
+    per_prompt: list[dict[str, Any]]
+
+
+def _hints(samples: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
+    """(P, N, 22, 3) robot-space targets and (P, N, 22) masks of task samples."""
+    from services.prior.guidance import dense_hints
+
+    pairs = [dense_hints(list(s.constraints), s.num_frames) for s in samples]
+    return np.stack([h.numpy() for h, _ in pairs]), np.stack([m.numpy() for _, m in pairs])
+
+
+def _sample(
+    pipe: Any, text: str, rows: int, N: int, preset: Any, hint: np.ndarray, mask: np.ndarray, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``rows`` clips of one prompt; noise from ``torch.Generator().manual_seed(seed)``."""
+    import torch
+
+    out = pipe.sample(
+        [text] * rows,
+        N,
+        preset,
+        torch.as_tensor(hint, dtype=torch.float32),
+        torch.as_tensor(mask),
+        torch.Generator().manual_seed(seed),
+    )
+    return out.features.double().numpy(), out.keypoints.double().numpy()
+
+
+def _calibrate(
+    pipe: Any,
+    samples: Sequence[Any],
+    hint: np.ndarray,
+    mask: np.ndarray,
+    scales: Sequence[float],
+    retarget_scale: float,
+    cfg: CalibConfig,
+) -> _Method:
+    """Prompt calibration: every scale per prompt, retarget, keep the closest in robot space."""
+    from services.prior.guidance import PRESETS
+
+    t0 = time.perf_counter()
+    S, P = len(scales), len(samples)
+    f = np.asarray(scales)[:, None, None, None]
+    human = []
+    for p, s in enumerate(samples):
+        _, kp = _sample(
+            pipe,
+            s.text,
+            S,
+            s.num_frames,
+            PRESETS[cfg.preset],
+            hint[p][None] * f,
+            np.repeat(mask[p][None], S, 0),
+            cfg.seed + p,
+        )
+        human.append(kp)
+    trajs = retarget_human(
+        np.concatenate(human),
+        retarget_scale,
+        [s.text for s in samples for _ in scales],
+        cfg.batch_size,
+        cfg.retarget_iterations,
+    )
+    kept, errs, rows = [], [], []
+    for p in range(P):
+        cand = trajs[p * S : (p + 1) * S]
+        e = [control_l2(robot_keypoints(t), hint[p], mask[p]) for t in cand]
+        best = int(np.argmin(e))
+        kept.append(cand[best])
+        errs.append(e[best])
+        rows.append({"control_l2_m_per_scale": e, "best_scale": float(scales[best])})
+    return _Method(kept, errs, P * S, time.perf_counter() - t0, rows)
+
+
+def _robot(
+    pipe: Any, samples: Sequence[Any], hint: np.ndarray, mask: np.ndarray, cfg: CalibConfig
+) -> _Method:
+    """Pre-retargeting: the robot-space prior prompted directly, then F_post."""
+    from services.prior.guidance import PRESETS
+    from services.prior.postprocess import PostConfig, features_to_trajectories
+
+    t0 = time.perf_counter()
+    post = PostConfig(batch_size=cfg.batch_size)
+    if cfg.f_post_iterations is not None:
+        post = replace(post, options=replace(post.options, iterations=cfg.f_post_iterations))
+    feats, kps = [], []
+    for p, s in enumerate(samples):
+        fe, kp = _sample(
+            pipe, s.text, 1, s.num_frames, PRESETS[cfg.preset], hint[p][None], mask[p][None], cfg.seed + p
+        )
+        feats.append(fe)
+        kps.append(kp)
+    trajs, _ = features_to_trajectories(
+        np.concatenate(feats),
+        np.concatenate(kps),
+        [s.text for s in samples],
+        post,
+        np.stack([s.hand_state for s in samples]),
+    )
+    errs = [control_l2(robot_keypoints(t), hint[p], mask[p]) for p, t in enumerate(trajs)]
+    return _Method(list(trajs), errs, len(samples), time.perf_counter() - t0, [{} for _ in samples])
+
+
+def _metrics(
+    method: _Method,
+    samples: Sequence[Any],
+    hint: np.ndarray,
+    mask: np.ndarray,
+    evaluator: Any,
+    reference: np.ndarray,
+    cfg: CalibConfig,
+) -> dict[str, Any]:
+    """Screen the kept trajectories and compute the method's row (module doc)."""
+    from services.common.motion_features import encode_trajectory
+    from services.prior.eval_model import frechet_distance
+    from services.prior.post_optimize import PostOptConfig
+    from services.prior.tasks.pipeline import screen
+
+    t0 = time.perf_counter()
+    post = PostOptConfig()
+    if cfg.post_opt_iterations is not None:
+        post = replace(post, iterations=cfg.post_opt_iterations)
+    screened = screen(method.trajectories, samples, post)
+    screen_s = time.perf_counter() - t0
+    emb_x = evaluator.embed_motions([encode_trajectory(t).features for t in method.trajectories])
+    valid = [c.kept for c in screened]
+    n_valid = int(sum(valid))
+    counts: dict[str, int] = {}
+    for c in screened:
+        for v in (*c.pre_verdicts, *c.verdicts):
+            counts[v.name] = counts.get(v.name, 0) + int(v.passed)
+    after = [
+        control_l2(robot_keypoints(c.trajectory), hint[p], mask[p]) if c.post is not None else None
+        for p, c in enumerate(screened)
+    ]
+    for p, c in enumerate(screened):
+        method.per_prompt[p] |= {
+            "control_l2_m": method.control_l2[p],
+            "control_l2_after_post_m": after[p],
+            "valid": bool(c.kept),
+            "failed": [v.name for v in (*c.pre_verdicts, *c.verdicts) if not v.passed],
+        }
+    post_vals = [a for a in after if a is not None]
+    return {
+        "fid": frechet_distance(reference, emb_x) if len(emb_x) >= 2 and len(reference) >= 2 else None,
+        "control_l2_m": float(np.mean(method.control_l2)),
+        "control_l2_after_post_m": float(np.mean(post_vals)) if post_vals else None,
+        "valid_pct": 100.0 * n_valid / len(screened),
+        "valid": n_valid,
+        "prompts": len(screened),
+        "samples_drawn": method.drawn,
+        "samples_per_valid": method.drawn / n_valid if n_valid else None,
+        "filter_pass": {k: v / len(screened) for k, v in counts.items()},
+        "wall_s": method.generate_s + screen_s,
+        "generate_s": method.generate_s,
+        "screen_s": screen_s,
+    }
+
+
+_NOTES = (
+    "FID uses the project's robot-space evaluator (services.prior.eval_model) on robot features of "
+    "the kept trajectories against every window of the dataset; with the tiny demo data (tens of "
+    "windows, one sample per prompt) it is noisy: compare methods run together, not across runs.",
+    "Control L2: mean distance of the robot's keypoints (FK) to the robot-space constraints on the "
+    "constrained entries, before post-optimisation; valid % counts kept trajectories passing every "
+    "task filter after post-optimisation (services.prior.tasks.pipeline.screen).",
+    "samples_per_valid: candidates drawn (prompt calibration: one per scale per prompt; the robot "
+    "model: one per prompt) divided by valid trajectories; null when none is valid.",
+)
+
+
+def run_baseline(
+    robot_pipe: Any,
+    human_pipe: Any,
+    evaluator: Any,
+    reference_features: Sequence[np.ndarray],
+    retarget_scale: float,
+    config: CalibConfig | None = None,
+    meta: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Run both methods on the same prompts and seeds and report them side by side.
+
+    Args:
+        robot_pipe: The robot-space prior (``services.prior.pipeline.PriorPipeline``).
+        human_pipe: The human-space model (same class, human features).
+        evaluator: The robot-space evaluator (``services.prior.eval_model.Evaluator``).
+        reference_features: Raw robot features of the dataset's windows (FID's reference).
+        retarget_scale: Human → robot scale of the human model's subjects.
+        config: Options.
+        meta: Extra top-level report fields.
+
+    Returns:
+        The JSON-ready report (``REPORT_SCHEMA``; keys in docs/prior.md).
+    """
+    from services.prior.guidance import PRESETS
+    from services.prior.tasks import get_task
+
+    cfg = config or CalibConfig()
+    cfg.validate()
+    if not retarget_scale > 0:
+        raise InvalidInput("retarget_scale", f"must be > 0, got {retarget_scale}")
+    scales = cfg.scales or default_scales(retarget_scale)
+    template = get_task(cfg.task)
+    samples = [template.sample(cfg.seed + p, cfg.num_frames) for p in range(cfg.num_prompts)]
+    hint, mask = _hints(samples)
+    t0 = time.perf_counter()
+    reference = evaluator.embed_motions(list(reference_features))
+    calib = _calibrate(human_pipe, samples, hint, mask, scales, retarget_scale, cfg)
+    robot = _robot(robot_pipe, samples, hint, mask, cfg)
+    methods = {
+        "prompt_calib": _metrics(calib, samples, hint, mask, evaluator, reference, cfg),
+        "pre_retarget": _metrics(robot, samples, hint, mask, evaluator, reference, cfg),
+    }
+    prompts = [
+        {
+            "index": p,
+            "seed": cfg.seed + p,
+            "params": s.instance.params,
+            "events": s.instance.events,
+            "prompt_calib": calib.per_prompt[p],
+            "pre_retarget": robot.per_prompt[p],
+        }
+        for p, s in enumerate(samples)
+    ]
+    import torch
+
+    return {
+        "schema": REPORT_SCHEMA,
+        "created_at": datetime.now(UTC).isoformat(),
+        **dict(meta or {}),
+        "task": cfg.task,
+        "text": template.text,
+        "config": asdict(cfg),
+        "guidance": PRESETS[cfg.preset].to_dict(),
+        "retarget_scale": retarget_scale,
+        "height_ratio": 1.0 / retarget_scale,
+        "scales": list(scales),
+        "reference_windows": len(reference),
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(),
+        },
+        "methods": methods,
+        "prompts": prompts,
+        "total_s": time.perf_counter() - t0,
+        "notes": list(_NOTES),
+    }
+
+
+def run_files(
+    checkpoint: Path,
+    human_checkpoint: Path,
+    evaluator: Path,
+    reference_features: Sequence[np.ndarray],
+    retarget_scale: float,
+    config: CalibConfig,
+    out: Path,
+    meta: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Load both models and the evaluator, ``run_baseline``, write ``out`` (JSON) and its ``.md`` table."""
+    from services.common.artifacts import atomic_write_json
+    from services.prior.eval_model import load_evaluator
+    from services.prior.pipeline import load_pipeline
+
+    t0 = time.perf_counter()
+    robot, human, ev = load_pipeline(checkpoint), load_pipeline(human_checkpoint), load_evaluator(evaluator)
+    info = {
+        "checkpoint": str(checkpoint),
+        "human_checkpoint": str(human_checkpoint),
+        "evaluator": {"path": str(evaluator), **ev.meta},
+        **dict(meta or {}),
+        "load_s": time.perf_counter() - t0,
+    }
+    report = run_baseline(robot, human, ev, reference_features, retarget_scale, config, info)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out, report)
+    out.with_suffix(".md").write_text(report_markdown(report))
+    log.info("wrote %s", out)
+    return report
+
+
+_ROWS = (("Prompt-Calib. (human model)", "prompt_calib"), ("Pre-retargeting (robot model)", "pre_retarget"))
+
+
+def _fmt(value: Any, digits: int = 3) -> str:
+    return "–" if value is None else f"{value:.{digits}f}" if isinstance(value, float) else str(value)
+
+
+def report_markdown(report: Mapping[str, Any]) -> str:
+    """The comparison table of a report (one row per method)."""
+    head = (
+        "| Method | FID ↓ | Ctrl L2 (m) ↓ | Valid Traj. (%) ↑ | samples / valid ↓ "
+        "| samples drawn | wall (s) |\n"
+        "|---|---|---|---|---|---|---|\n"
+    )
+    lines = []
+    for label, key in _ROWS:
+        m = report["methods"][key]
+        lines.append(
+            f"| {label} | {_fmt(m['fid'])} | {_fmt(m['control_l2_m'])} | {_fmt(m['valid_pct'], 1)} | "
+            f"{_fmt(m['samples_per_valid'], 1)} | {m['samples_drawn']} | {_fmt(m['wall_s'], 1)} |"
+        )
+    return head + "\n".join(lines) + "\n"
