@@ -181,6 +181,9 @@ class CalibConfig:
     """Guidance preset of both models (``services.prior.guidance.PRESETS``)."""
     seed: int = 0
     """Seeds the prompts and the sampling noise (prompt p: ``seed + p``, both methods)."""
+    robot_best_of: int = 1
+    """> 1: also report the robot-space prior keeping the best of this many candidates per prompt
+    (the same sample budget as the calibration when it equals the number of scales)."""
     batch_size: int = 8
     """Clips per retargeting / F_post solve (padded; one compilation)."""
     retarget_iterations: int | None = None
@@ -209,6 +212,8 @@ class CalibConfig:
             raise InvalidInput("--scales", f"factors must be finite and in [0.2, 5], got {list(self.scales)}")
         if self.preset not in PRESETS:
             raise InvalidInput("--preset", f"unknown preset {self.preset!r}; choose from {sorted(PRESETS)}")
+        if not 1 <= self.robot_best_of <= 64:
+            raise InvalidInput("--robot-best-of", f"must be in [1, 64], got {self.robot_best_of}")
         if self.batch_size < 1:
             raise InvalidInput("--batch-size", f"must be >= 1, got {self.batch_size}")
         for name in ("retarget_iterations", "f_post_iterations", "post_opt_iterations"):
@@ -391,31 +396,54 @@ def _calibrate(
 
 def _robot(
     pipe: Any, samples: Sequence[Any], hint: np.ndarray, mask: np.ndarray, cfg: CalibConfig
-) -> _Method:
-    """Pre-retargeting: the robot-space prior prompted directly, then F_post."""
+) -> tuple[_Method, _Method]:
+    """Pre-retargeting: the robot-space prior prompted directly, then F_post.
+
+    Draws ``cfg.robot_best_of`` candidates per prompt (one batch from seed + p) and returns two
+    methods: candidate 0 of every prompt, and the candidate closest to the constraints.
+    """
     from services.prior.guidance import PRESETS
     from services.prior.postprocess import PostConfig, features_to_trajectories
 
     t0 = time.perf_counter()
+    k = cfg.robot_best_of
     post = PostConfig(batch_size=cfg.batch_size)
     if cfg.f_post_iterations is not None:
         post = replace(post, options=replace(post.options, iterations=cfg.f_post_iterations))
     feats, kps = [], []
     for p, s in enumerate(samples):
         fe, kp = _sample(
-            pipe, s.text, 1, s.num_frames, PRESETS[cfg.preset], hint[p][None], mask[p][None], cfg.seed + p
+            pipe,
+            s.text,
+            k,
+            s.num_frames,
+            PRESETS[cfg.preset],
+            np.repeat(hint[p][None], k, 0),
+            np.repeat(mask[p][None], k, 0),
+            cfg.seed + p,
         )
         feats.append(fe)
         kps.append(kp)
     trajs, _ = features_to_trajectories(
         np.concatenate(feats),
         np.concatenate(kps),
-        [s.text for s in samples],
+        [s.text for s in samples for _ in range(k)],
         post,
-        np.stack([s.hand_state for s in samples]),
+        np.stack([s.hand_state for s in samples for _ in range(k)]),
     )
-    errs = [control_l2(robot_keypoints(t), hint[p], mask[p]) for p, t in enumerate(trajs)]
-    return _Method(list(trajs), errs, len(samples), time.perf_counter() - t0, [{} for _ in samples])
+    elapsed = time.perf_counter() - t0
+    first, best = _Method([], [], len(samples), elapsed, []), _Method([], [], len(samples) * k, elapsed, [])
+    for p in range(len(samples)):
+        cand = trajs[p * k : (p + 1) * k]
+        e = [control_l2(robot_keypoints(t), hint[p], mask[p]) for t in cand]
+        j = int(np.argmin(e))
+        first.trajectories.append(cand[0])
+        first.control_l2.append(e[0])
+        first.per_prompt.append({})
+        best.trajectories.append(cand[j])
+        best.control_l2.append(e[j])
+        best.per_prompt.append({"control_l2_m_per_candidate": e, "best_candidate": j})
+    return first, best
 
 
 def _metrics(
@@ -443,9 +471,12 @@ def _metrics(
     valid = [c.kept for c in screened]
     n_valid = int(sum(valid))
     counts: dict[str, int] = {}
+    values: dict[str, list[float]] = {}
     for c in screened:
         for v in (*c.pre_verdicts, *c.verdicts):
             counts[v.name] = counts.get(v.name, 0) + int(v.passed)
+            if v.value is not None:
+                values.setdefault(v.name, []).append(float(v.value))
     after = [
         control_l2(robot_keypoints(c.trajectory), hint[p], mask[p]) if c.post is not None else None
         for p, c in enumerate(screened)
@@ -468,6 +499,7 @@ def _metrics(
         "samples_drawn": method.drawn,
         "samples_per_valid": method.drawn / n_valid if n_valid else None,
         "filter_pass": {k: v / len(screened) for k, v in counts.items()},
+        "filter_median": {k: float(np.median(v)) for k, v in values.items()},
         "wall_s": method.generate_s + screen_s,
         "generate_s": method.generate_s,
         "screen_s": screen_s,
@@ -523,11 +555,13 @@ def run_baseline(
     t0 = time.perf_counter()
     reference = evaluator.embed_motions(list(reference_features))
     calib = _calibrate(human_pipe, samples, hint, mask, scales, retarget_scale, cfg)
-    robot = _robot(robot_pipe, samples, hint, mask, cfg)
+    robot, robot_best = _robot(robot_pipe, samples, hint, mask, cfg)
     methods = {
         "prompt_calib": _metrics(calib, samples, hint, mask, evaluator, reference, cfg),
         "pre_retarget": _metrics(robot, samples, hint, mask, evaluator, reference, cfg),
     }
+    if cfg.robot_best_of > 1:
+        methods["pre_retarget_best_of"] = _metrics(robot_best, samples, hint, mask, evaluator, reference, cfg)
     prompts = [
         {
             "index": p,
@@ -599,7 +633,11 @@ def run_files(
     return report
 
 
-_ROWS = (("Prompt-Calib. (human model)", "prompt_calib"), ("Pre-retargeting (robot model)", "pre_retarget"))
+_ROWS = (
+    ("Prompt-Calib. (human model, best of the scales)", "prompt_calib"),
+    ("Pre-retargeting (robot model, 1 sample)", "pre_retarget"),
+    ("Pre-retargeting (robot model, best of n)", "pre_retarget_best_of"),
+)
 
 
 def _fmt(value: Any, digits: int = 3) -> str:
@@ -615,6 +653,8 @@ def report_markdown(report: Mapping[str, Any]) -> str:
     )
     lines = []
     for label, key in _ROWS:
+        if key not in report["methods"]:
+            continue
         m = report["methods"][key]
         lines.append(
             f"| {label} | {_fmt(m['fid'])} | {_fmt(m['control_l2_m'])} | {_fmt(m['valid_pct'], 1)} | "

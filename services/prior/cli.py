@@ -107,6 +107,12 @@ def _add_baseline(ps: argparse._SubParsersAction) -> None:
     )
     b.add_argument("--preset", default="fast", help="guidance preset of both models (default fast)")
     b.add_argument("--seed", type=int, default=0)
+    b.add_argument(
+        "--robot-best-of",
+        type=int,
+        default=1,
+        help="also report the robot prior's best of this many per prompt",
+    )
     b.add_argument("--batch-size", type=int, default=8, help="clips per retargeting / F_post solve")
     b.add_argument("--retarget-iterations", type=int, help="override the retargeting solver's iterations")
     b.add_argument("--f-post-iterations", type=int, help="override F_post's iterations")
@@ -139,6 +145,7 @@ def _baseline(args: argparse.Namespace) -> int:
         preset=args.preset,
         seed=args.seed,
         batch_size=args.batch_size,
+        robot_best_of=args.robot_best_of,
         retarget_iterations=args.retarget_iterations,
         f_post_iterations=args.f_post_iterations,
         post_opt_iterations=args.post_opt_iterations,

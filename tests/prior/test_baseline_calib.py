@@ -137,6 +137,7 @@ def test_tiny_end_to_end_report(
         num_frames=60,
         scales=(1.2, 1.4),
         batch_size=2,
+        robot_best_of=2,
         retarget_iterations=3,
         f_post_iterations=3,
         post_opt_iterations=3,
@@ -151,12 +152,14 @@ def test_tiny_end_to_end_report(
     )
     assert report["schema"] == bc.REPORT_SCHEMA and report["scales"] == [1.2, 1.4]
     calib, robot = report["methods"]["prompt_calib"], report["methods"]["pre_retarget"]
-    for m in (calib, robot):
+    best = report["methods"]["pre_retarget_best_of"]
+    for m in (calib, robot, best):
         assert {"fid", "control_l2_m", "valid_pct", "samples_per_valid", "wall_s", "filter_pass"} <= set(m)
         assert m["prompts"] == 1 and 0.0 <= m["valid_pct"] <= 100.0 and m["control_l2_m"] >= 0.0
         assert m["fid"] is None  # one kept trajectory per method: no covariance
         assert "target_error" in m["filter_pass"]
-    assert calib["samples_drawn"] == 2 and robot["samples_drawn"] == 1
+    assert calib["samples_drawn"] == 2 and robot["samples_drawn"] == 1 and best["samples_drawn"] == 2
+    assert best["control_l2_m"] <= robot["control_l2_m"] + 1e-12
     (prompt,) = report["prompts"]
     errs = prompt["prompt_calib"]["control_l2_m_per_scale"]
     assert len(errs) == 2 and prompt["prompt_calib"]["control_l2_m"] == pytest.approx(min(errs))
@@ -166,10 +169,13 @@ def test_tiny_end_to_end_report(
 
 
 def test_retargeted_candidate_follows_the_human(human_joints: np.ndarray) -> None:
-    """The shared solver puts the robot's wrists near the scaled human wrists."""
+    """The shared solver puts the robot's wrists near the scaled human wrists.
+
+    Same solve shape and options as the end-to-end test (one compilation for both).
+    """
     canon = motion.canonicalize(human_joints, human_keypoint_rotations(human_joints))
     kp = canon.positions[None, :60]
-    (traj,) = bc.retarget_human(kp, 0.7, ["x"], batch_size=1, iterations=10)
+    (traj,) = bc.retarget_human(kp, 0.7, ["x"], batch_size=2, iterations=3)
     assert traj.num_frames == 60 and traj.fps == motion.FEATURE_FPS
     robot = bc.robot_keypoints(traj)
     wrist = HUMAN_JOINT_NAMES.index("right_wrist")
@@ -187,6 +193,7 @@ def test_retargeted_candidate_follows_the_human(human_joints: np.ndarray) -> Non
         (["--task", "juggle"], "--task"),
         (["--num-frames", "10"], "--num-frames"),
         (["--batch-size", "0"], "--batch-size"),
+        (["--robot-best-of", "0"], "--robot-best-of"),
         ([], "--human-checkpoint"),
     ],
 )
