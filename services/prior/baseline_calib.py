@@ -570,6 +570,7 @@ def run_baseline(
             "events": s.instance.events,
             "prompt_calib": calib.per_prompt[p],
             "pre_retarget": robot.per_prompt[p],
+            **({"pre_retarget_best_of": robot_best.per_prompt[p]} if cfg.robot_best_of > 1 else {}),
         }
         for p, s in enumerate(samples)
     ]

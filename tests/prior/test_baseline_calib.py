@@ -164,6 +164,7 @@ def test_tiny_end_to_end_report(
     errs = prompt["prompt_calib"]["control_l2_m_per_scale"]
     assert len(errs) == 2 and prompt["prompt_calib"]["control_l2_m"] == pytest.approx(min(errs))
     assert prompt["prompt_calib"]["best_scale"] in (1.2, 1.4)
+    assert len(prompt["pre_retarget_best_of"]["control_l2_m_per_candidate"]) == 2
     table = bc.report_markdown(report)
     assert "Prompt-Calib." in table and "Pre-retargeting" in table
 
