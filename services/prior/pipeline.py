@@ -15,13 +15,31 @@ from dataclasses import dataclass, field
 import torch
 
 from protos.motion import decode_keypoints_torch
-from services.prior.guidance import GuidancePreset, constraint_error, constraint_loss, omnicontrol_step
+from services.prior.guidance import (
+    GuidancePreset,
+    bone_lengths,
+    bone_loss,
+    constraint_error,
+    constraint_loss,
+    omnicontrol_step,
+)
 from services.prior.model import ControlledMotionModel
 from services.prior.schedule import CosineSchedule
 
 __all__ = ["PriorPipeline", "SampleOutput", "load_pipeline"]
 
 TextEncoderFn = Callable[[Sequence[str]], torch.Tensor]
+Generators = torch.Generator | Sequence[torch.Generator] | None
+"""One RNG for the whole batch, one per row (a row's noise then does not depend on its batch), or None."""
+
+
+def _randn(shape: tuple[int, ...], generator: Generators) -> torch.Tensor:
+    """Standard normal noise of ``shape`` (B, ...); with one generator per row, row b uses generator b."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return torch.randn(shape, generator=generator)
+    if len(generator) != shape[0]:
+        raise ValueError(f"expected {shape[0]} generators (one per row), got {len(generator)}")
+    return torch.stack([torch.randn(shape[1:], generator=g) for g in generator])
 
 
 @dataclass
@@ -91,15 +109,25 @@ class PriorPipeline:
         return x.detach()
 
     def _guide_x0(
-        self, x: torch.Tensor, hint, hmask, iters: int, lr: float, tol: float = 0.0
-    ) -> torch.Tensor:  # type: ignore[no-untyped-def]
+        self,
+        x: torch.Tensor,
+        hint: torch.Tensor,
+        hmask: torch.Tensor,
+        iters: int,
+        lr: float,
+        tol: float = 0.0,
+        bone_weight: float = 0.0,
+    ) -> torch.Tensor:
         """Adam on the *raw* features of an x0 estimate towards the constraints (squared L2).
 
         Raw units make the step size a distance (m per step) whatever the feature statistics,
         and Adam's per-dim scaling copes with the root dims' leverage (a root velocity moves
-        every later frame). Stops early once every constrained entry is within ``tol``.
+        every later frame). With ``bone_weight`` > 0 the bone lengths of the estimate are held
+        (``guidance.bone_loss``), so the skeleton follows a dragged keypoint. Stops early once
+        every constrained entry is within ``tol``.
         """
         raw = self.denormalize(x).detach()
+        bones0 = bone_lengths(decode_keypoints_torch(raw)).detach() if bone_weight > 0 else None
         m = torch.zeros_like(raw)
         v = torch.zeros_like(raw)
         w = hmask.to(raw.dtype)
@@ -108,7 +136,10 @@ class PriorPipeline:
                 rg = raw.requires_grad_(True)
                 kp = decode_keypoints_torch(rg)
                 d2 = ((kp - hint) ** 2).sum(-1) * w
-                (grad,) = torch.autograd.grad(d2.sum(), rg)
+                loss = d2.sum()
+                if bones0 is not None:
+                    loss = loss + bone_weight * bone_loss(kp, bones0).sum()
+                (grad,) = torch.autograd.grad(loss, rg)
             if tol > 0 and i % 10 == 0 and float(d2.max()) < tol * tol:
                 break
             m = 0.9 * m + 0.1 * grad
@@ -127,7 +158,7 @@ class PriorPipeline:
         preset: GuidancePreset,
         hint: torch.Tensor | None = None,
         hint_mask: torch.Tensor | None = None,
-        generator: torch.Generator | None = None,
+        generator: Generators = None,
     ) -> SampleOutput:
         """Draw one clip per text.
 
@@ -137,7 +168,9 @@ class PriorPipeline:
             preset: Sampler and guidance settings.
             hint: (B, N, 22, 3) targets in the start frame, m, or None.
             hint_mask: (B, N, 22) bool, or None.
-            generator: Seeded RNG for reproducible draws.
+            generator: Seeded RNG for reproducible draws, or one per row (a request's samples then
+                come out the same whatever else shares the batch, up to float rounding and the
+                final refinement's batch-wide early stop).
         """
         t0 = time.perf_counter()
         B = len(texts)
@@ -148,20 +181,22 @@ class PriorPipeline:
         if not guided:
             hint = hint_mask = None
         sched = self._sched(preset.steps)
-        x = torch.randn(B, num_frames, self.mean.numel(), generator=generator)
+        x = _randn((B, num_frames, self.mean.numel()), generator)
         for i in reversed(range(len(sched))):
             t = int(sched.timesteps[i])
             x0 = self._predict_x0(x, t, emb, fmask, hint, hint_mask, preset.cfg_scale)
             iters = preset.late_inner_iters if t < preset.late_step else preset.inner_iters
             if guided and preset.target == "x0":
-                x0 = self._guide_x0(x0, hint, hint_mask, iters, preset.step_scale)
+                x0 = self._guide_x0(
+                    x0, hint, hint_mask, iters, preset.step_scale, bone_weight=preset.bone_weight
+                )
             if preset.sampler == "ddpm":
                 mean = sched.posterior_mean_coef1[i].float() * x0 + sched.posterior_mean_coef2[i].float() * x
                 var = float(sched.posterior_variance[i])
                 if guided and preset.target == "mean":
                     scale = omnicontrol_step(hint_mask, var, preset)  # type: ignore[arg-type]
                     mean = self._guide_mean(mean, hint, hint_mask, iters, scale)
-                noise = torch.randn(x.shape, generator=generator) if i > 0 else torch.zeros_like(x)
+                noise = _randn(tuple(x.shape), generator) if i > 0 else torch.zeros_like(x)
                 x = mean + (var**0.5) * noise
             else:
                 a = float(sched.alphas_cumprod[i])
@@ -169,7 +204,15 @@ class PriorPipeline:
                 eps = (x - a**0.5 * x0) / (1 - a) ** 0.5
                 x = a_prev**0.5 * x0 + (1 - a_prev) ** 0.5 * eps if i > 0 else x0
         if guided and preset.final_iters:
-            x = self._guide_x0(x, hint, hint_mask, preset.final_iters, preset.step_scale, preset.tolerance_m)
+            x = self._guide_x0(
+                x,
+                hint,  # type: ignore[arg-type]
+                hint_mask,  # type: ignore[arg-type]
+                preset.final_iters,
+                preset.step_scale,
+                preset.tolerance_m,
+                preset.bone_weight,
+            )
         t_loop = time.perf_counter()
         feats = self.denormalize(x)
         kp = decode_keypoints_torch(feats)

@@ -13,8 +13,9 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+import redis
 
-from services.common.redis_server import stop_embedded
+from services.common.redis_server import connect, embedded_url, socket_path, stop_embedded
 
 _STARTED = re.compile(r"started (\S+) \(pid (\d+)\)")
 
@@ -48,6 +49,13 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _answers(home: Path) -> bool:
+    try:
+        return bool(connect(embedded_url(home), home).ping())
+    except (redis.exceptions.ConnectionError, OSError):
+        return False
+
+
 def _cli(*args: str, home: Path) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "DREAMCTL_HOME": str(home)}
     return subprocess.run(
@@ -71,7 +79,7 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
     home = tmp_path / "home"
     base = _free_port_block(4)
     env = {**os.environ, "DREAMCTL_HOME": str(home), "PYTHONUNBUFFERED": "1"}
-    args = ["up", "--retarget-workers", "1", "--no-sim", "--base-port", str(base)]
+    args = ["up", "--retarget-workers", "1", "--trainer-workers", "0", "--no-sim", "--base-port", str(base)]
     args += ["--zenoh-port", str(_free_port_block(1))]
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.cli", *args],
@@ -96,7 +104,8 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
                 break
         text = "".join(lines)
         assert "retarget-api       up" in text and "gateway            up" in text, text
-        assert set(pids) == {"retarget-api", "retarget-worker-1", "gateway"}, text
+        assert {"retarget-api", "retarget-worker-1", "trainer-api", "gateway"} <= set(pids), text
+        assert "NOT HEALTHY" not in text, text
 
         os.kill(pids["retarget-worker-1"], signal.SIGKILL)
         os.kill(pids["retarget-api"], signal.SIGKILL)
@@ -121,12 +130,13 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
 
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=60) == 0
-        children = [*restarted.values(), pids["gateway"]]
+        children = [*restarted.values(), pids["gateway"], pids["trainer-api"]]
         for _ in range(50):
             if not any(_alive(p) for p in children):
                 break
             time.sleep(0.1)
         assert not any(_alive(p) for p in children)
+        assert not socket_path(home).exists() or not _answers(home), "up started Redis, so it stops it"
     finally:
         if proc.poll() is None:
             proc.kill()
