@@ -46,12 +46,13 @@ TaskName = Literal[
 """The paper's eight skills (appendix, "Task-specific Text Prompts"); names shared with the trainer."""
 TASK_NAMES: tuple[str, ...] = TaskName.__args__  # type: ignore[attr-defined]
 
-TargetRole = Literal["goal", "path", "shaping"]
+TargetRole = Literal["goal", "path", "shaping", "stance"]
 """What a target is for. ``goal``: the interaction point at its event frame(s) — it prompts the
 prior, the post-optimisation pulls the robot onto it and the target filters check it. ``path``: a
 trajectory to follow (drawer pull, wipe stroke) — prompt and post-optimisation, and the target
 filters when asked for all frames. ``shaping``: a prompt only (the side-grasp elbow, the knees of a
-stationary stance)."""
+stationary stance). ``stance``: feet held where the robot stands — prompt, and the
+post-optimisation keeps the soles there."""
 
 ObjectRole = Literal["table", "cube", "cup", "cabinet", "drawer", "handle", "wall", "box", "target"]
 """What a scene object is, so that the trainer can pick assets and rewards by role."""

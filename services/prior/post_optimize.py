@@ -94,6 +94,8 @@ class PostOptWeights:
     """Keypoints onto their ``goal`` targets (the wrist at contact; the squat pelvis)."""
     path: float = 10.0
     """Keypoints onto their ``path`` targets (drawer pull, wipe stroke)."""
+    stance: float = 10.0
+    """Feet onto their ``stance`` targets (``tasks.base.FeetStance``: a stationary stance)."""
     orientation: float = 1.0
     """End-effector orientation onto its targets ψ_des (side grasp, pouring, drawer handle)."""
     distance: float = 5.0
@@ -301,7 +303,8 @@ def _arrays(
             continue
         k = names.index(tgt.keypoint)
         pos_t[list(tgt.frames), k] = tgt.positions()
-        pos_w[list(tgt.frames), k] = weights.goal if tgt.role == "goal" else weights.path
+        role_weight = {"goal": weights.goal, "path": weights.path, "stance": weights.stance}
+        pos_w[list(tgt.frames), k] = role_weight[tgt.role]
     rot_t = np.tile(np.eye(3), (L, 22, 1, 1))
     rot_w = np.zeros((L, 22))
     for o in inst.orientations:

@@ -44,9 +44,16 @@ def samples() -> dict[str, TaskSample]:
     """Pick (table, grasp orientation) and Bimanual Pick (inter-hand distance) fitted into 64 frames,
     with the pick target where the demo's hand passes (the clip was not generated for it)."""
     pick = dataclasses.replace(
-        TASKS["pick"], x_range_m=(0.40, 0.45), y_range_m=(-0.20, -0.15), z_m=0.85, contact_frames=(40, 41)
+        TASKS["pick"],
+        x_range_m=(0.40, 0.45),
+        y_range_m=(-0.20, -0.15),
+        z_m=0.85,
+        contact_frames=(40, 41),
+        feet=None,  # the demo clip steps; a held stance would fight the terms checked here
     )
-    bimanual = dataclasses.replace(TASKS["bimanual_pick"], contact_frames=(30, 32), lift_delay_frames=20)
+    bimanual = dataclasses.replace(
+        TASKS["bimanual_pick"], contact_frames=(30, 32), lift_delay_frames=20, feet=None
+    )
     return {"pick": pick.sample(0, T), "bimanual_pick": bimanual.sample(0, T)}
 
 

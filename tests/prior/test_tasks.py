@@ -271,7 +271,7 @@ def test_stationary_templates_hold_the_feet_at_the_nominal_stance() -> None:
             continue
         assert set(held) == {"left_foot", "right_foot"}, name
         for k, t in held.items():
-            assert t.role == "shaping" and t.frames == tuple(range(s.num_frames)) and t.xyz == (feet[k],)
+            assert t.role == "stance" and t.frames == tuple(range(s.num_frames)) and t.xyz == (feet[k],)
     # the held feet are where the G1 stands: the lowest sole point on the floor, x and y as at rest
     from protos.embodiment import FEATURE_KEYPOINTS, FOOT_SOLE_POINTS
 

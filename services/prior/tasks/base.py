@@ -100,10 +100,10 @@ class FeetStance:
     """Feet are held at frames 0, stride, 2·stride, … (1 = every frame)."""
 
     def targets(self, num_frames: int) -> tuple[KeypointTarget, ...]:
-        """One held position per foot (role ``shaping``)."""
+        """One held position per foot (role ``stance``)."""
         frames = tuple(range(0, num_frames, max(1, self.frame_stride)))
         return tuple(
-            KeypointTarget(keypoint=name, frames=frames, xyz=(xyz,), role="shaping")
+            KeypointTarget(keypoint=name, frames=frames, xyz=(xyz,), role="stance")
             for name, xyz in nominal_feet().items()
         )
 
