@@ -34,8 +34,18 @@ __all__ = ["BatchesService", "batch_id", "work_dir"]
 
 
 def batch_id(request: CreateBatchRequest, model: str) -> str:
-    """``<task>-<12 hex of sha256(request, model)>``."""
-    text = json.dumps({"request": request.model_dump(mode="json"), "model": model}, sort_keys=True)
+    """``<task>-<12 hex of sha256(request, model, the task template's config)>``.
+
+    The template's config (its distributions, stance, filters, post-optimisation weights) is part
+    of the key, so a batch drawn under an older template is never returned for a changed one.
+    """
+    from pydantic_core import to_jsonable_python
+
+    from services.prior.tasks import TASKS
+
+    template = to_jsonable_python(TASKS[request.task]) if request.task in TASKS else None
+    key = {"request": request.model_dump(mode="json"), "model": model, "template": template}
+    text = json.dumps(key, sort_keys=True)
     return f"{request.task}-{hashlib.sha256(text.encode()).hexdigest()[:12]}"
 
 

@@ -225,3 +225,20 @@ def test_killed_worker_loses_and_duplicates_nothing(env: dict[str, Any], tmp_pat
     metas = [RobotTrajectory.load(p).meta["batch"] for p in sorted((art / "trajectories").glob("*.npz"))]
     keys = [(m["round"], m["row"]) for m in metas]
     assert keys == sorted(set(keys)), "each accepted row once, in round order"
+
+
+def test_batch_id_follows_the_request_the_model_and_the_template(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Same request → same id; a changed task template (e.g. its stance) → a new id."""
+    import dataclasses
+
+    from protos.api_prior import CreateBatchRequest
+    from services.prior import tasks as task_registry
+    from services.prior.batches import batch_id
+
+    req = CreateBatchRequest(task="punch", count=2, seed=0)
+    first = batch_id(req, "m")
+    assert batch_id(req, "m") == first and batch_id(req, "other") != first
+    changed = dict(task_registry.TASKS)
+    changed["punch"] = dataclasses.replace(changed["punch"], feet=None)
+    monkeypatch.setattr(task_registry, "TASKS", changed)
+    assert batch_id(req, "m") != first
