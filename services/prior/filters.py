@@ -248,15 +248,20 @@ def _root_height(ctx: FilterContext, p: RootHeightParams) -> FilterVerdict:
     return _verdict("root_height", value, p.min_height_m, value >= p.min_height_m, what, ">=")
 
 
-def _lowest_sole(ctx: FilterContext) -> np.ndarray:
+def _sole_tracks(ctx: FilterContext) -> np.ndarray:
+    """Heel and toe of both feet as four point tracks, (T, 4, 3).
+
+    Each sole point is followed on its own: following "the lowest sole point" of a flat foot would
+    jump between heel and toe (0.18 m apart) whenever their heights cross, which reads as sliding
+    at several m/s while the foot stands still.
+    """
     t = ctx.trajectory
     sole = sole_points(t.root_pos, t.root_quat, t.joint_pos)  # (T, 2, 2, 3)
-    low = np.argmin(sole[..., 2], axis=-1)[..., None, None]
-    return np.take_along_axis(sole, low, axis=2)[:, :, 0]
+    return sole.reshape(sole.shape[0], 4, 3)
 
 
 def _foot_slip(ctx: FilterContext, p: FootSlipParams) -> FilterVerdict:
-    ratio = foot_skating_ratio(_lowest_sole(ctx), ctx.trajectory.fps, p.height_m, p.speed_mps)
+    ratio = foot_skating_ratio(_sole_tracks(ctx), ctx.trajectory.fps, p.height_m, p.speed_mps)
     return _verdict(
         "foot_slip", ratio, p.max_skate_ratio, ratio <= p.max_skate_ratio, "foot-skating ratio", "<="
     )

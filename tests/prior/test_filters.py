@@ -217,3 +217,15 @@ def test_template_filters_run_on_a_sample() -> None:
     )
     assert all(by_name[n].passed for n in ("root_height", "foot_slip", "foot_stability"))
     assert not all_passed(verdicts)
+
+
+def test_a_flat_foot_rocking_heel_to_toe_does_not_slip() -> None:
+    """Heel and toe swap as the lowest sole point every frame: each point stands still, no slip."""
+    t = standing()
+    q = t.joint_pos.copy()
+    for side in ("left", "right"):
+        j = emb.JOINT_NAMES.index(f"{side}_ankle_pitch_joint")
+        q[:, j] += 0.01 * np.where(np.arange(T) % 2 == 0, 1.0, -1.0)  # ±0.6°: heel/toe cross
+    rocking = RobotTrajectory(fps=FPS, root_pos=t.root_pos, root_quat=t.root_quat, joint_pos=q)
+    v = Filter("foot_slip")(FilterContext(rocking))
+    assert v.passed and v.value == 0.0, v
