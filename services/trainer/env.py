@@ -344,6 +344,8 @@ class G1TrackingEnv(VecEnv):
         task = self.task
         out = tm.root_height(v, task.termination_height_m) | tm.root_tilt(v, task.termination_tilt)
         out |= tm.end_effector_height(v, task.termination_end_effector_m)
+        if task.termination_contact_clearance_m is not None:
+            out |= tm.bad_floor_contact(v, task.termination_contact_clearance_m)
         return out.numpy() | ~np.isfinite(self.state).all(axis=1)
 
     def _finish(self, ids: np.ndarray, failed: np.ndarray, log: dict) -> None:

@@ -6,10 +6,13 @@ import torch
 
 from services.trainer.mdp.view import StepView
 
-__all__ = ["end_effector_height", "root_height", "root_tilt"]
+__all__ = ["bad_floor_contact", "end_effector_height", "root_height", "root_tilt"]
 
 _END_EFFECTORS = (4, 5, 10, 11)
 """Indices in ``scene.KEY_BODIES`` of the ankles and wrists."""
+_NOT_FEET = (0, 1, 2, 3, 6, 7, 8, 9)
+"""Indices in ``scene.KEY_BODIES`` of the bodies that must never touch the floor: pelvis, torso,
+knees, shoulders, elbows (the wrists may, e.g. to pick from the floor)."""
 
 
 def _gravity_b(quat: torch.Tensor) -> torch.Tensor:
@@ -32,3 +35,13 @@ def end_effector_height(v: StepView, threshold: float = 0.25) -> torch.Tensor:
     idx = list(_END_EFFECTORS)
     err = torch.abs(v.key_pos[:, idx, 2] - v.ref_key_pos[:, idx, 2])
     return torch.any(err > threshold, dim=-1)
+
+
+def bad_floor_contact(v: StepView, clearance: float = 0.05) -> torch.Tensor:
+    """A body other than the feet and hands (pelvis, torso, knees, shoulders, elbows) at the floor.
+
+    The MJX G1 collides only its feet with the floor (explicit contact pairs), so a fallen body
+    would pass through it instead of making a contact a sensor could report; its frame origin
+    coming within ``clearance`` m of the floor is the contact test.
+    """
+    return torch.any(v.key_pos[:, list(_NOT_FEET), 2] < clearance, dim=-1)

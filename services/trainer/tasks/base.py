@@ -119,6 +119,9 @@ class TaskConfig:
     """Gravity-direction deviation that ends an episode."""
     termination_end_effector_m: float = 0.25
     """Ankle/wrist height deviation that ends an episode, m."""
+    termination_contact_clearance_m: float | None = 0.05
+    """Pelvis, torso, knees, shoulders or elbows this close to the floor end an episode, m
+    (``terminations.bad_floor_contact``); None disables it."""
 
     def objects(self) -> tuple[SceneObject, ...]:
         """The nominal scene (object set and sizes; poses are set per episode)."""
