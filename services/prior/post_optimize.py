@@ -337,9 +337,13 @@ def _arrays(
     mask[:T] = 1.0
     pos_w[T:] = rot_w[T:] = pair_w[T:] = 0.0
     ref = _reference(traj)
+    contact = ref["ref_contact"].copy()
+    for tgt in inst.targets:  # a held stance is a foot in contact on every held frame
+        if tgt.role == "stance" and tgt.keypoint in ("left_foot", "right_foot"):
+            contact[[f for f in tgt.frames if f < T], ("left_foot", "right_foot").index(tgt.keypoint)] = 1.0
     return {
         "ref_keypoints": _pad(ref["ref_keypoints"], L),
-        "ref_contact": _pad(ref["ref_contact"], L),
+        "ref_contact": _pad(contact, L),
         "ref_foot_distance": ref["ref_foot_distance"],
         "q0": _pad(traj.joint_pos, L),
         "root_pos0": _pad(traj.root_pos, L),
