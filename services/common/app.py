@@ -38,6 +38,7 @@ from __future__ import annotations
 import importlib.metadata
 import inspect
 import logging
+import threading
 from collections.abc import Awaitable, Callable, Sequence
 from http import HTTPStatus
 from typing import Annotated, Any, TypeVar
@@ -83,9 +84,34 @@ __all__ = [
     "metrics_registry",
     "require_token",
     "settings_dependency",
+    "store_service",
 ]
 
 logger = logging.getLogger(__name__)
+
+_V = TypeVar("_V")
+_SERVICE_LOCK = threading.Lock()
+
+
+def store_service(
+    request: Request, attr: str, factory: Callable[[Any, Any, Any], _V], settings: CommonSettings
+) -> _V:
+    """A queue-backed service ``factory(settings, redis, store)`` kept in ``app.state.<attr>``.
+
+    Made on first use (so an app starts without Redis) and shared by every later request; the
+    Redis connection and artifact store come from ``settings``.
+    """
+    from services.common.artifacts import ArtifactStore
+    from services.common.redis_server import connect
+
+    with _SERVICE_LOCK:
+        service: _V | None = getattr(request.app.state, attr, None)
+        if service is None:
+            client = connect(settings.redis_url, settings.home)
+            service = factory(settings, client, ArtifactStore.from_settings(settings))
+            setattr(request.app.state, attr, service)
+        return service
+
 
 Readiness = Callable[[], bool | Awaitable[bool]]
 """Readiness check for ``/healthz``: True when ready. Sync callables run in a thread."""

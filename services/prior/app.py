@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import io
 import json
-import threading
 from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
@@ -41,7 +40,7 @@ from protos.api_prior import (
 from protos.embodiment import JOINT_NAMES
 from protos.motion import FEATURE_FPS
 from services.common.app import create_app as create_service_app
-from services.common.app import metrics_registry, settings_dependency
+from services.common.app import metrics_registry, settings_dependency, store_service
 from services.common.artifacts import ArtifactStore, validate_artifact_id
 from services.common.redis_server import connect
 from services.common.settings import load_settings
@@ -64,7 +63,6 @@ from services.prior.web import mount_web
 __all__ = ["create_app", "router"]
 
 SettingsDep = Annotated[PriorSettings, Depends(settings_dependency(PriorSettings))]
-_lock = threading.Lock()
 
 
 def get_registry(request: Request) -> ModelRegistry:
@@ -83,13 +81,7 @@ def get_batcher(request: Request) -> DynamicBatcher:
 
 def get_batches(request: Request, settings: SettingsDep) -> BatchesService:
     """The app's ``BatchesService``, connected to Redis on first use."""
-    with _lock:
-        service: BatchesService | None = getattr(request.app.state, "batches", None)
-        if service is None:
-            client = connect(settings.redis_url, settings.home)
-            service = BatchesService(settings, client, ArtifactStore.from_settings(settings))
-            request.app.state.batches = service
-        return service
+    return store_service(request, "batches", BatchesService, settings)
 
 
 RegistryDep = Annotated[ModelRegistry, Depends(get_registry)]

@@ -7,7 +7,6 @@
 
 from __future__ import annotations
 
-import threading
 from typing import Annotated
 
 import redis
@@ -16,8 +15,8 @@ from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request, Respons
 from protos.api import ErrorBody
 from protos.api_retarget import CreateDatasetRequest, CreateDatasetResponse, DatasetList, DatasetStatus
 from services.common.app import create_app as create_service_app
-from services.common.app import settings_dependency
-from services.common.artifacts import ArtifactStore, validate_artifact_id
+from services.common.app import settings_dependency, store_service
+from services.common.artifacts import validate_artifact_id
 from services.common.redis_server import connect
 from services.common.settings import load_settings
 from services.retarget.builds import DatasetExists, DatasetsService
@@ -25,20 +24,13 @@ from services.retarget.service_config import RetargetServiceSettings
 
 __all__ = ["create_app", "router"]
 
-_lock = threading.Lock()
 
 SettingsDep = Annotated[RetargetServiceSettings, Depends(settings_dependency(RetargetServiceSettings))]
 
 
 def get_service(request: Request, settings: SettingsDep) -> DatasetsService:
     """The app's ``DatasetsService``, connected to Redis on first use."""
-    with _lock:
-        service: DatasetsService | None = getattr(request.app.state, "datasets", None)
-        if service is None:
-            client = connect(settings.redis_url, settings.home)
-            service = DatasetsService(settings, client, ArtifactStore.from_settings(settings))
-            request.app.state.datasets = service
-        return service
+    return store_service(request, "datasets", DatasetsService, settings)
 
 
 ServiceDep = Annotated[DatasetsService, Depends(get_service)]

@@ -7,7 +7,6 @@ reward, success), ``GET /v1/jobs/{id}/policy`` downloads the exported policy (zi
 
 from __future__ import annotations
 
-import threading
 from typing import Annotated, Any
 
 import redis
@@ -16,8 +15,8 @@ from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request, Respons
 from protos.api import ErrorBody
 from protos.api_trainer import TrainJobRequest, TrainJobStatus
 from services.common.app import create_app as create_service_app
-from services.common.app import settings_dependency
-from services.common.artifacts import ArtifactStore, validate_artifact_id
+from services.common.app import settings_dependency, store_service
+from services.common.artifacts import validate_artifact_id
 from services.common.redis_server import connect
 from services.common.settings import load_settings
 from services.trainer.config import TrainerSettings
@@ -25,20 +24,13 @@ from services.trainer.jobs import TrainJobs
 
 __all__ = ["create_app", "router"]
 
-_lock = threading.Lock()
 
 SettingsDep = Annotated[TrainerSettings, Depends(settings_dependency(TrainerSettings))]
 
 
 def get_jobs(request: Request, settings: SettingsDep) -> TrainJobs:
     """The app's :class:`TrainJobs`, connected to Redis on first use."""
-    with _lock:
-        jobs: TrainJobs | None = getattr(request.app.state, "train_jobs", None)
-        if jobs is None:
-            client = connect(settings.redis_url, settings.home)
-            jobs = TrainJobs(settings, client, ArtifactStore.from_settings(settings))
-            request.app.state.train_jobs = jobs
-        return jobs
+    return store_service(request, "train_jobs", TrainJobs, settings)
 
 
 JobsDep = Annotated[TrainJobs, Depends(get_jobs)]
