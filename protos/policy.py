@@ -13,9 +13,15 @@ trainer used it, is baked into the exported module (rsl-rl exports its normalise
 Action semantics (the gateway applies exactly this)::
 
     q_target = default_joint_pos                                  # every joint, incl. locked ones
+    if action_offset == "reference":                              # residual on the reference motion
+        q_target[action_joints] = reference.joint_pos[k + 1][action_joints]
     q_target[action_joints] += action_scale * action[:n_joints]   # n_joints = len(action_joint_names)
+    q_target = clip(q_target, joint limits)
     hand_cmd = (action[n_joints:] > hand_command_threshold)       # 1 = close, 0 = open
     tau = kp * (q_target - q) - kd * dq                           # on the robot, at the physics rate
+
+where ``k`` is the reference frame the observation was built at (the policy's ``reference.npz``,
+one frame per control period, held at its last frame).
 
 Observations are the concatenation of ``observation`` terms in order, each ``clip(scale * term)``;
 the term names and sizes the gateway can build are :data:`OBSERVATION_TERMS`.
@@ -48,6 +54,7 @@ __all__ = [
     "REFERENCE_FILE",
     "REFERENCE_TERMS",
     "SCHEMA",
+    "ActionOffset",
     "ObsTerm",
     "PolicyFormat",
     "PolicyInfo",
@@ -69,6 +76,8 @@ HAND_COMMAND_NAMES: tuple[str, ...] = ("left_hand", "right_hand")
 """The two hand open/close commands that follow the joint actions (paper §III-C)."""
 PolicyFormat = Literal["torchscript", "onnx"]
 """Exported policy file formats."""
+ActionOffset = Literal["default_pose", "reference"]
+"""What joint actions are offsets from (:attr:`PolicyMetadata.action_offset`)."""
 METADATA_FILES: dict[PolicyFormat, str] = {"torchscript": "policy.pt.json", "onnx": "policy.onnx.json"}
 """Metadata file names inside a policy artifact directory, in the order the gateway prefers them."""
 _POLICY_FILES: dict[PolicyFormat, str] = {"torchscript": "policy.pt", "onnx": "policy.onnx"}
@@ -174,6 +183,9 @@ class PolicyMetadata(BaseModel):
     """Per action joint, rad per unit action (a single number is broadcast)."""
     observation: list[ObsTerm] = Field(min_length=1)
     """Ordered observation terms."""
+    action_offset: ActionOffset = "default_pose"
+    """What the joint actions are offsets from: the default pose, or the reference motion's next
+    frame (a residual tracking policy: zero action replays the reference through the PD loop)."""
     meta: dict[str, Any] = Field(default_factory=dict)
     """Free-form provenance (trainer job id, iteration, git revision...)."""
 
@@ -209,6 +221,8 @@ class PolicyMetadata(BaseModel):
         names = [t.name for t in self.observation]
         if len(set(names)) != len(names):
             raise ValueError("observation term names must be unique")
+        if self.action_offset == "reference" and not any(n.startswith("ref_") for n in names):
+            raise ValueError("action_offset 'reference' needs a reference motion (no ref_ observation term)")
         return self
 
     @property

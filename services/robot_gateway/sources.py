@@ -88,6 +88,9 @@ class PolicySource:
         self._scale = np.asarray(meta.action_scale, dtype=np.float64)
         self._n = len(self._index)
         self._threshold = meta.hand_command_threshold
+        self._residual = meta.action_offset == "reference"
+        if self._residual and policy.reference is None:
+            raise InvalidInput("policy", "action_offset 'reference' but the policy has no reference motion")
         self.last_action = np.zeros(meta.action_dim)
         """The previous raw action (the ``last_action`` observation)."""
         self.last_obs = np.zeros(meta.obs_dim, dtype=np.float32)
@@ -111,6 +114,12 @@ class PolicySource:
             raise FloatingPointError("policy output holds NaN or infinity")
         self.last_obs, self.last_action = obs, action
         q = self.initial_pose.copy()
+        if self._residual:
+            ref = self.policy.reference
+            assert ref is not None
+            # the builder advanced to the next frame: the one this action's targets lead to
+            k = min(self.builder.frame, ref.num_frames - 1)
+            q[self._index] = ref.joint_pos[k][self._index]
         q[self._index] += self._scale * action[: self._n]
         hand = (action[self._n :] > self._threshold).astype(np.float64)
         return SourceOutput(q=q, hand_cmd=hand, kp=self.kp, kd=self.kd)

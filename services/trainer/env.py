@@ -27,7 +27,7 @@ from tensordict import TensorDict
 
 from protos.embodiment import DOF27_JOINT_INDICES, NUM_JOINTS, g1
 from protos.observations import ObsSources, build_observation
-from protos.policy import CONTROL_HZ, DEFAULT_OBSERVATION, OBSERVATION_TERMS, ObsTerm
+from protos.policy import CONTROL_HZ, DEFAULT_OBSERVATION, OBSERVATION_TERMS, ActionOffset, ObsTerm
 from protos.reference_motion import ReferenceWindow, offsets_in_frames
 from protos.rotations import quat_mul_np, quat_to_mat_np
 from services.trainer.mdp import rewards as rw
@@ -65,8 +65,15 @@ class EnvConfig:
     action_scale: float | None = None
     """rad per unit action for every joint; None = mjlab's G1 rule ``0.25 · τ_max / kp`` per joint
     (weak, stiff joints move less per unit: wrists ~0.07 rad, knees 0.35, ankles 0.44)."""
-    action_clip: float = 10.0
-    """Raw actions are clipped to ±this (rsl-rl's Gaussian is unbounded)."""
+    action_offset: ActionOffset = "reference"
+    """Joint actions are offsets from the reference's next frame (residual tracking: a zero action
+    replays the reference through the PD loop, so PPO learns the balance corrections only), or
+    from the default pose (``default_pose``: mjlab / BeyondMimic)."""
+    action_clip: float = 100.0
+    """Raw actions are clipped to ±this (rsl-rl's Gaussian is unbounded; a numerical guard only:
+    the joint targets are clipped to the joint range, as the gateway does). With the per-joint
+    scales a wrist moves 0.075 rad per unit, so a reference wrist 1.6 rad from the default pose
+    needs |a| ≈ 22."""
     hand_time_constant_s: float = 0.1
     """Lag of the hand closure behind its command (the sim robot's)."""
     attach_distance_m: float = 0.08
@@ -79,6 +86,12 @@ class EnvConfig:
     """Domain randomisation on (off for deterministic tests and evaluation without DR)."""
     adaptive_sampling: bool = True
     """Failure-adaptive start phases (else every episode starts at frame 0 of a random clip)."""
+    goal_focus: float = 0.5
+    """With adaptive sampling, this fraction of episodes starts ``goal_lead_s`` before the clip's
+    t_g instead (tasks with an interaction time only): success can only be scored in an episode
+    that reaches t_g, and a policy still learning to balance rarely survives seconds of lead-in."""
+    goal_lead_s: tuple[float, float] = (0.7, 2.5)
+    """Range of the lead before t_g of a goal-focused start, s (uniform)."""
 
     def action_scales(self) -> np.ndarray:
         """(27,) rad per unit action of the action joints."""
@@ -155,6 +168,21 @@ class G1TrackingEnv(VecEnv):
         self.offsets = offsets_in_frames(self.hz)
         self.max_episode_length = round(task.episode_s * self.hz)
         self.sampler = AdaptivePhaseSampler(bank, seed=seed)
+        self._clip_goal = np.array(
+            [
+                task.episode(
+                    bank.tasks[c],
+                    bank.hand_pos[bank.clip_start[c] : bank.clip_start[c] + bank.clip_len[c]],
+                    bank.key_pos[bank.clip_start[c] : bank.clip_start[c] + bank.clip_len[c]],
+                    None,
+                ).goal_frame
+                for c in range(bank.num_clips)
+            ]
+            if task.name != "none"
+            else np.zeros(bank.num_clips),
+            dtype=np.int64,
+        )
+        """t_g of every clip, frames (0: the task has none)."""
         n = self.num_envs
         self.state = np.zeros((n, self.nstate))
         self.control = np.zeros((n, self.ncontrol))
@@ -204,7 +232,10 @@ class G1TrackingEnv(VecEnv):
         a = np.clip(actions.detach().cpu().numpy().astype(np.float64), -cfg.action_clip, cfg.action_clip)
         self.prev_action, self.action = self.action, a
         target = np.tile(self.default_pos, (self.num_envs, 1))
+        if cfg.action_offset == "reference":
+            target[:, self.action_idx] = self.bank.joint_pos[self._ref_index(1)][:, self.action_idx]
         target[:, self.action_idx] += self._action_scales * a[:, : len(self.action_idx)]
+        np.clip(target, self.robot.pos_lower, self.robot.pos_upper, out=target)
         alpha = min(1.0, 1.0 / (self.hz * cfg.hand_time_constant_s))
         self.hand_state += alpha * ((a[:, len(self.action_idx) :] > 0.0) - self.hand_state)
         self._update_attachments()
@@ -377,6 +408,12 @@ class G1TrackingEnv(VecEnv):
         k = ids.size
         if cfg.adaptive_sampling:
             bins, clips, frames = self.sampler.sample(k)
+            focus = (self.rng.random(k) < cfg.goal_focus) & (self._clip_goal[clips] > 0)
+            if focus.any():
+                lo, hi = (round(x * self.hz) for x in cfg.goal_lead_s)
+                lead = self.rng.integers(lo, hi + 1, int(focus.sum()))
+                frames[focus] = np.maximum(0, self._clip_goal[clips[focus]] - lead)
+                bins[focus] = self.sampler.bin_of(clips[focus], frames[focus])
         else:
             bins, clips, frames = (
                 np.zeros(k, dtype=np.int64),

@@ -30,6 +30,7 @@ def policy_metadata(task: str, env_cfg: EnvConfig, meta: dict[str, Any] | None =
             "action_scale": env_cfg.action_scales().tolist(),
             "observation": policy_observation_terms(),
             "control_hz": env_cfg.control_hz,
+            "action_offset": env_cfg.action_offset,
             "meta": dict(meta or {}),
         }
     )

@@ -11,6 +11,7 @@ policy falls are replayed more often.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -19,7 +20,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from protos.embodiment import JOINT_NAMES, load_model
+from protos.embodiment import JOINT_NAMES, g1, load_model
 from protos.errors import InvalidInput
 from protos.reference_motion import ReferenceMotion
 from protos.tasks import TaskInstance
@@ -27,7 +28,20 @@ from protos.trajectory import RobotTrajectory
 from protos.trajectory_formats import from_mjlab_npz
 from services.trainer.scene import HANDS, KEY_BODIES
 
-__all__ = ["AdaptivePhaseSampler", "ReferenceBank", "load_trajectories"]
+__all__ = [
+    "DEFAULT_CUTOFF_HZ",
+    "AdaptivePhaseSampler",
+    "ReferenceBank",
+    "gaussian_lowpass",
+    "load_trajectories",
+    "smooth_trajectory",
+]
+
+DEFAULT_CUTOFF_HZ = 6.0
+"""Low-pass cutoff applied to references before tracking, Hz. Diffusion samples carry
+frame-to-frame jitter (the demo prior's Punch clips: joint speeds of 12–20 rad/s at the 95th
+percentile–max, 2.5× the second difference of retargeted mocap) that a PD-driven G1 cannot
+follow; human motion has little power above ~6 Hz."""
 
 logger = logging.getLogger(__name__)
 
@@ -69,6 +83,51 @@ def _task_of(traj: RobotTrajectory) -> TaskInstance | None:
     except ValueError:
         logger.warning("ignoring malformed meta.task of %s", traj.source or "a reference")
         return None
+
+
+def gaussian_lowpass(x: np.ndarray, cutoff_hz: float, fps: float) -> np.ndarray:
+    """Zero-phase Gaussian low-pass of ``x`` (T, ...) along time (reflected ends).
+
+    The kernel's half-power frequency is ``cutoff_hz``: σ_t = √(ln 2) / (2π f_c) s.
+    """
+    sigma = np.sqrt(np.log(2.0)) / (2.0 * np.pi * cutoff_hz) * fps
+    radius = int(np.ceil(3.0 * sigma))
+    if radius < 1 or x.shape[0] < 2:
+        return np.array(x, dtype=np.float64)
+    k = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+    k /= k.sum()
+    pad = min(radius, x.shape[0] - 1)
+    padded = np.pad(np.asarray(x, dtype=np.float64), [(pad, pad)] + [(0, 0)] * (x.ndim - 1), mode="reflect")
+    if pad < radius:  # clip shorter than the kernel: edge-extend the rest
+        extra = radius - pad
+        padded = np.pad(padded, [(extra, extra)] + [(0, 0)] * (x.ndim - 1), mode="edge")
+    flat = padded.reshape(padded.shape[0], -1)
+    out = np.stack([np.convolve(flat[:, j], k, mode="valid") for j in range(flat.shape[1])], axis=1)
+    return out.reshape(x.shape)
+
+
+def smooth_trajectory(traj: RobotTrajectory, cutoff_hz: float) -> RobotTrajectory:
+    """``traj`` with root position, orientation and joint positions low-passed at ``cutoff_hz``.
+
+    Quaternions are sign-aligned frame to frame, filtered component-wise and renormalised (for
+    the small rotations within one kernel width this equals filtering on the tangent space).
+    Joint positions stay inside the G1's limits. Hand commands and objects are unchanged.
+    """
+    if cutoff_hz <= 0.0 or cutoff_hz >= traj.fps / 2.0:
+        return traj
+    quat = np.array(traj.root_quat, dtype=np.float64)
+    flips = np.cumprod(np.where(np.sum(quat[1:] * quat[:-1], axis=1) < 0.0, -1.0, 1.0))
+    quat[1:] *= flips[:, None]
+    quat = gaussian_lowpass(quat, cutoff_hz, traj.fps)
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    robot = g1()
+    joints = np.clip(gaussian_lowpass(traj.joint_pos, cutoff_hz, traj.fps), robot.pos_lower, robot.pos_upper)
+    return dataclasses.replace(
+        traj,
+        root_pos=gaussian_lowpass(traj.root_pos, cutoff_hz, traj.fps),
+        root_quat=quat,
+        joint_pos=joints,
+    )
 
 
 @dataclass(frozen=True)
@@ -117,14 +176,21 @@ class ReferenceBank:
         return len(self.motions)
 
     @classmethod
-    def from_trajectories(cls, trajectories: Sequence[RobotTrajectory], hz: float) -> ReferenceBank:
-        """Resample every clip to ``hz`` and run FK on every frame.
+    def from_trajectories(
+        cls,
+        trajectories: Sequence[RobotTrajectory],
+        hz: float,
+        cutoff_hz: float | None = DEFAULT_CUTOFF_HZ,
+    ) -> ReferenceBank:
+        """Low-pass (:func:`smooth_trajectory`; None = raw), resample every clip to ``hz`` and run FK.
 
         Raises:
             InvalidInput: No clip, or a clip shorter than 1 s.
         """
         if not trajectories:
             raise InvalidInput("references", "no reference trajectories")
+        if cutoff_hz is not None:
+            trajectories = [smooth_trajectory(t, cutoff_hz) for t in trajectories]
         motions = [ReferenceMotion.from_trajectory(t, hz) for t in trajectories]
         for i, m in enumerate(motions):
             if m.num_frames < int(hz):
@@ -214,6 +280,15 @@ class AdaptivePhaseSampler:
         bins = self.rng.choice(len(self.fail), size=count, p=self.probabilities)
         frame = self.rng.integers(self.bin_start[bins], self.bin_stop[bins])
         return bins, self.bin_clip[bins], frame
+
+    def bin_of(self, clips: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """The bin index holding each (clip, frame) start (the last bin of its clip past the end)."""
+        out = np.empty(len(clips), dtype=np.int64)
+        for j, (c, f) in enumerate(zip(clips, frames, strict=True)):
+            mine = np.flatnonzero(self.bin_clip == c)
+            k = np.searchsorted(self.bin_start[mine], f, side="right") - 1
+            out[j] = mine[max(0, k)]
+        return out
 
     def update(self, bins: np.ndarray, failed: np.ndarray) -> None:
         """Record the outcome of episodes that started in ``bins`` (failed: terminated early)."""

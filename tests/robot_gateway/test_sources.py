@@ -95,3 +95,46 @@ def test_reference_tracking_policy_needs_and_plays_its_reference(tmp_path: Path)
     assert source.builder.frame == 3 and source.last_obs.shape == (meta.obs_dim,)
     source.reset()
     assert source.builder.frame == 0
+
+
+def test_a_residual_policy_offsets_the_reference_next_frame(tmp_path: Path) -> None:
+    """``action_offset: reference``: targets = reference frame k+1 + scale · action (protos.policy)."""
+    from protos.policy import (
+        DEFAULT_OBSERVATION,
+        OBSERVATION_TERMS,
+        REFERENCE_FILE,
+        ObsTerm,
+        PolicyMetadata,
+        build_rsl_rl_actor,
+        default_metadata,
+        export_rsl_rl_actor,
+    )
+
+    robot = g1()
+    plain = default_metadata(robot, task="punch")
+    with pytest.raises(InvalidInput, match="action_offset"):
+        PolicyMetadata.parse(plain.model_dump(by_alias=True) | {"action_offset": "reference"})
+    terms = [*DEFAULT_OBSERVATION, ObsTerm(name="ref_joint_pos", size=OBSERVATION_TERMS["ref_joint_pos"])]
+    meta = plain.model_copy(update={"observation": terms, "action_offset": "reference"})
+    actor = build_rsl_rl_actor(meta)
+    paths = export_rsl_rl_actor(actor, meta, tmp_path, formats=("torchscript",))
+    frames = 5
+    joints = np.tile(robot.default_pos, (frames, 1)) + np.linspace(0.0, 0.2, frames)[:, None]
+    RobotTrajectory(
+        fps=50.0,
+        root_pos=np.tile([0.0, 0.0, 0.75], (frames, 1)),
+        root_quat=np.tile([1.0, 0, 0, 0], (frames, 1)),
+        joint_pos=joints,
+    ).save(tmp_path / REFERENCE_FILE)
+    source = PolicySource(load_policy(paths["torchscript"], robot, 50.0))
+    source.reset()
+    idx = np.asarray(meta.action_indices)
+    scale = np.asarray(meta.action_scale)
+    for k in range(frames + 1):
+        out = source.step(StateMsg(q=robot.default_pos.copy()))
+        ref = source.policy.reference
+        assert ref is not None
+        expected = ref.joint_pos[min(k + 1, frames - 1)][idx] + scale * source.last_action[: len(idx)]
+        np.testing.assert_allclose(out.q[idx], expected, atol=1e-9)
+        locked = np.setdiff1d(np.arange(len(robot.default_pos)), idx)
+        np.testing.assert_allclose(out.q[locked], np.asarray(meta.default_joint_pos)[locked])

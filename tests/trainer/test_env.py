@@ -151,3 +151,37 @@ def test_a_prior_instance_places_and_sizes_the_scene(bank: ReferenceBank) -> Non
         np.testing.assert_allclose(env.target_pos[0][2], 0.73)
     finally:
         env.close()
+
+
+def test_residual_actions_offset_the_reference_and_targets_stay_in_range(bank: ReferenceBank) -> None:
+    env = G1TrackingEnv(make_task("none"), bank, 2, EnvConfig(randomize=False, adaptive_sampling=False))
+    try:
+        nxt = bank.joint_pos[env._ref_index(1)]
+        env.step(torch.zeros(2, 29))
+        idx = env.action_idx
+        np.testing.assert_allclose(env._last_target[:, idx], nxt[:, idx])
+        env.step(torch.full((2, 29), 90.0))  # far beyond every joint's range
+        assert (env._last_target <= g1().pos_upper + 1e-12).all()
+        assert (env._last_target >= g1().pos_lower - 1e-12).all()
+    finally:
+        env.close()
+    env = G1TrackingEnv(make_task("none"), bank, 1, EnvConfig(randomize=False, action_offset="default_pose"))
+    try:
+        env.step(torch.zeros(1, 29))
+        np.testing.assert_allclose(env._last_target[0], env.default_pos)
+    finally:
+        env.close()
+
+
+def test_goal_focused_starts_lead_t_g(bank: ReferenceBank) -> None:
+    cfg = EnvConfig(goal_focus=1.0, goal_lead_s=(0.7, 1.5))
+    env = G1TrackingEnv(make_task("punch"), bank, 64, cfg, seed=3)
+    try:
+        lead = env._clip_goal[env.clip] - env.start_frame
+        assert (env._clip_goal > 0).all()
+        assert lead.min() >= 35 and lead.max() <= 75
+        bins = env.start_bin
+        assert (env.sampler.bin_clip[bins] == env.clip).all()
+        assert (env.sampler.bin_start[bins] <= env.start_frame).all()
+    finally:
+        env.close()
