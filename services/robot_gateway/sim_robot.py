@@ -33,6 +33,7 @@ from protos.robot import (
     CommandMsg,
     StateMsg,
 )
+from services.common.render import render_gif
 
 __all__ = ["SCENES", "SceneSpec", "SimRobot", "VideoRecorder", "build_model", "register_scene"]
 
@@ -279,25 +280,4 @@ class VideoRecorder:
         """Render the captured poses and write the GIF; returns its path (None with no frames)."""
         if not self.snapshots:
             return None
-        from PIL import Image
-
-        width, height = self.size
-        model = self.sim.model
-        renderer = mujoco.Renderer(model, height, width)
-        data = mujoco.MjData(model)
-        camera = mujoco.MjvCamera()
-        camera.distance, camera.elevation, camera.azimuth = 3.0, -15.0, 135.0
-        frames = []
-        try:
-            for qpos in self.snapshots:
-                data.qpos[:] = qpos
-                mujoco.mj_forward(model, data)
-                camera.lookat[:] = data.xpos[self.sim._pelvis]
-                renderer.update_scene(data, camera)
-                frames.append(Image.fromarray(renderer.render()).quantize(colors=128))
-        finally:
-            renderer.close()
-        first, *rest = frames
-        first.save(self.path, save_all=True, append_images=rest, duration=round(1000 / self.fps), loop=0)
-        logger.info("wrote %d frames to %s", len(frames), self.path)
-        return self.path
+        return render_gif(self.sim.model, self.snapshots, self.path, fps=self.fps, size=self.size)

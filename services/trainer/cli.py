@@ -54,6 +54,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--threads", type=int, default=2)
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--out", type=Path, default=None, help="write the JSON result here too")
+    ev.add_argument(
+        "--start-lead-s",
+        type=float,
+        default=None,
+        help="start each episode this many seconds before the clip's t_g (default: at its first frame)",
+    )
+    ev.add_argument("--video", type=Path, default=None, help="render env 0's episode into this .gif")
     ev.set_defaults(func=_eval)
 
     wk = tsub.add_parser("worker", help="run training jobs from the train stream until stopped")
@@ -134,7 +141,11 @@ def _eval(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)
     cfg = EnvConfig(threads=_positive("threads", args.threads))
-    result = evaluate_policy(args.policy, task, bank, num_envs, args.seed, cfg)
+    if args.video is not None and args.video.suffix.lower() != ".gif":
+        raise InvalidInput("video", f"{args.video.name}: only .gif is supported")
+    result = evaluate_policy(
+        args.policy, task, bank, num_envs, args.seed, cfg, start_lead_s=args.start_lead_s, video=args.video
+    )
     print(format_table([result]))
     line = json.dumps(result.to_json())
     if args.out is not None:

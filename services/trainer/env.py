@@ -347,6 +347,17 @@ class G1TrackingEnv(VecEnv):
             goal_frame=t(self.goal_frame.copy()),
         )
 
+    def qpos(self, i: int) -> np.ndarray:
+        """(nq,) env ``i``'s current generalised positions (for rendering)."""
+        return self.state[i, self._qpos0 : self._qpos0 + self.nq].copy()
+
+    def mocap(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Env ``i``'s mocap body poses: (nmocap, 3) positions, (nmocap, 4) quaternions."""
+        m = self.scene.model.nmocap
+        pos = self.control[i, self._mocap_pos0 : self._mocap_pos0 + 3 * m].reshape(m, 3)
+        quat = self.control[i, self._mocap_quat0 : self._mocap_quat0 + 4 * m].reshape(m, 4)
+        return pos.copy(), quat.copy()
+
     # ------------------------------------------------------------------ MDP
 
     def _reward(self, v: StepView) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

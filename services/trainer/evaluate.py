@@ -18,6 +18,7 @@ import torch
 
 from protos.errors import InvalidInput
 from protos.policy import METADATA_FILES, PolicyMetadata
+from services.common.render import render_gif
 from services.trainer.env import EnvConfig, G1TrackingEnv, policy_observation_terms
 from services.trainer.references import ReferenceBank
 from services.trainer.tasks.base import TaskConfig
@@ -36,6 +37,7 @@ class EvalResult:
         control_error_m: Mean control error over episodes that reached the task window, m (None: none did).
         terminated_ratio: Fraction of episodes ended early (fall / tracking loss).
         seed: Random seed of the randomisation.
+        start_lead_s: Episodes started this long before t_g (None: at the clip's first frame).
     """
 
     task: str
@@ -44,6 +46,7 @@ class EvalResult:
     control_error_m: float | None
     terminated_ratio: float
     seed: int
+    start_lead_s: float | None = None
 
     def to_json(self) -> dict[str, object]:
         """JSON-ready dict."""
@@ -57,11 +60,25 @@ def evaluate_policy(
     num_envs: int = 100,
     seed: int = 0,
     env_cfg: EnvConfig | None = None,
+    start_lead_s: float | None = None,
+    video: Path | None = None,
 ) -> EvalResult:
     """Run one randomised episode per env with the TorchScript policy of ``policy_dir``.
 
+    Args:
+        policy_dir: Exported policy directory (its TorchScript file is run).
+        task: Task config.
+        bank: Reference clips.
+        num_envs: Environments, one episode each.
+        seed: Randomisation seed.
+        env_cfg: Simulation settings (sampling and randomisation are set here).
+        start_lead_s: Start every episode this long before its clip's t_g instead of at the
+            clip's first frame (tasks with an interaction time).
+        video: Also render environment 0's episode into this ``.gif`` (25 fps).
+
     Raises:
-        InvalidInput: No TorchScript policy there, or its observation layout is not the env's.
+        InvalidInput: No TorchScript policy there, its observation layout is not the env's, or
+            ``start_lead_s`` for a task without an interaction time.
     """
     meta_path = policy_dir / METADATA_FILES["torchscript"]
     meta = PolicyMetadata.load(meta_path)
@@ -69,13 +86,24 @@ def evaluate_policy(
         raise InvalidInput("policy", f"{meta_path}: observation layout differs from the trainer env's")
     if num_envs <= 0:
         raise InvalidInput("num_envs", f"must be > 0, got {num_envs}")
+    if start_lead_s is not None and (task.name == "none" or start_lead_s <= 0.0):
+        raise InvalidInput(
+            "start_lead_s", f"needs a task with an interaction time and a value > 0 ({task.name})"
+        )
     module = torch.jit.load(str(policy_dir / meta.policy_file), map_location="cpu").eval()
     cfg = replace(env_cfg or EnvConfig(), adaptive_sampling=False, randomize=True)
+    if start_lead_s is not None:
+        cfg = replace(cfg, adaptive_sampling=True, goal_focus=1.0, goal_lead_s=(start_lead_s, start_lead_s))
     env = G1TrackingEnv(task, bank, num_envs, cfg, seed=seed)
+    frames: list[np.ndarray] = []
+    mocap: list[tuple[np.ndarray, np.ndarray]] = []
     try:
         obs = env.get_observations()
         limit = env.max_episode_length + 1
-        for _ in range(limit):
+        for step in range(limit):
+            if video is not None and env.episodes_done[0] == 0 and step % 2 == 0:
+                frames.append(env.qpos(0))
+                mocap.append(env.mocap(0))
             with torch.no_grad():
                 action = module(obs["policy"])
             obs, _, _, _ = env.step(action)
@@ -84,6 +112,8 @@ def evaluate_policy(
         out = env.first_outcome.copy()
         open_ = np.isnan(out[:, 0])  # still running at the limit: take the episode so far
         out[open_, 0], out[open_, 1], out[open_, 2] = env.success[open_], env.min_error[open_], 0.0
+        if video is not None:
+            render_gif(env.scene.model, frames, video, fps=env.hz / 2, mocap=mocap)
     finally:
         env.close()
     success = np.nan_to_num(out[:, 0], nan=0.0)
@@ -95,6 +125,7 @@ def evaluate_policy(
         control_error_m=float(errors.mean()) if errors.size else None,
         terminated_ratio=float(np.nan_to_num(out[:, 2], nan=0.0).mean()),
         seed=seed,
+        start_lead_s=start_lead_s,
     )
 
 

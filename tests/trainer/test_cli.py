@@ -25,6 +25,22 @@ def test_train_then_eval(reference_dir: Path, tmp_path: Path, capsys: pytest.Cap
     assert "| punch |" in printed
     record = json.loads(result.read_text())
     assert record["episodes"] == 4 and 0.0 <= record["success_ratio"] <= 1.0
+    assert record["start_lead_s"] is None
+    # episodes started 1 s before t_g, with env 0's episode rendered
+    video = tmp_path / "rollout.gif"
+    args = ["trainer", "eval", "--task", "punch", "--policy", str(run / "policy"), "--references"]
+    args += [str(reference_dir), "--num-envs", "2", "--threads", "1", "--start-lead-s", "1.0"]
+    args += ["--video", str(video), "--out", str(result)]
+    assert main(args) == 0
+    assert json.loads(result.read_text())["start_lead_s"] == 1.0
+    from PIL import Image
+
+    with Image.open(video) as gif:
+        assert gif.n_frames >= 2 and gif.size == (320, 240)
+    args[-1:] = [str(tmp_path / "bad.gif")]
+    args[args.index("--start-lead-s") + 1] = "-1"
+    assert main(args) == 2
+    assert "start_lead_s:" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
