@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from protos.jobs import JobStatus
 from protos.tasks import TASK_NAMES
 
-__all__ = ["TrainJobRequest", "TrainJobStatus"]
+__all__ = ["CurvePoint", "TrainCurve", "TrainJobRequest", "TrainJobStatus"]
 
 _ID = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
 
@@ -31,6 +33,23 @@ class TrainJobRequest(BaseModel):
     """Random seed."""
     job_id: str | None = Field(default=None, pattern=_ID)
     """Idempotency key: the same id again returns the existing job."""
+    goal_focus: float | None = Field(default=None, ge=0.0, le=1.0)
+    """Fraction of episodes started shortly before the clip's t_g (default: the env's, 0.5)."""
+    goal_lead_s: tuple[float, float] | None = None
+    """(lo, hi) lead of those starts before t_g, s (default: the env's, 0.7–2.5)."""
+    eval_envs: int = Field(default=0, ge=0, le=1000)
+    """After export, evaluate over this many randomised environments (0: no evaluation)."""
+    eval_start_lead_s: float | None = Field(default=None, gt=0.0, le=30.0)
+    """Evaluation episodes start this long before t_g (default: at the clip's first frame)."""
+    video: bool = False
+    """With an evaluation, render its first environment's episode (``GET /v1/jobs/{id}/video``)."""
+
+    @field_validator("goal_lead_s")
+    @classmethod
+    def _lead(cls, value: tuple[float, float] | None) -> tuple[float, float] | None:
+        if value is not None and not 0.0 < value[0] <= value[1] <= 30.0:
+            raise ValueError(f"must be 0 < lo <= hi <= 30, got {list(value)}")
+        return value
 
     @field_validator("task")
     @classmethod
@@ -43,6 +62,10 @@ class TrainJobRequest(BaseModel):
     def _one_source(self) -> TrainJobRequest:
         if (self.batch_id is None) == (self.references is None):
             raise ValueError("give exactly one of batch_id and references")
+        if self.video and self.eval_envs == 0:
+            raise ValueError("video needs an evaluation (eval_envs > 0)")
+        if self.eval_start_lead_s is not None and self.task == "none":
+            raise ValueError("eval_start_lead_s needs a task with an interaction time")
         return self
 
 
@@ -75,3 +98,30 @@ class TrainJobStatus(BaseModel):
     """Last error."""
     policy_url: str | None = None
     """Where to download the exported policy once the job succeeded."""
+    evaluation: dict[str, Any] | None = None
+    """The post-training evaluation (``dreamctl trainer eval``'s JSON) once it ran."""
+    video_url: str | None = None
+    """Where to download the evaluation rollout GIF once it was rendered."""
+
+
+class CurvePoint(BaseModel):
+    """One PPO iteration of a job's learning curve."""
+
+    iteration: int
+    env_steps: int
+    mean_reward: float
+    success_ratio: float | None = None
+    """Success ratio of the iteration's eligible episodes (None: none finished)."""
+    control_error_m: float | None = None
+    """Mean control error of those episodes, m."""
+    iteration_s: float | None = None
+    """Wall-clock of the iteration, s."""
+
+
+class TrainCurve(BaseModel):
+    """``GET /v1/jobs/{id}/curve``: the learning curve, evenly subsampled."""
+
+    id: str
+    iterations: int
+    """Iterations recorded so far."""
+    points: list[CurvePoint]

@@ -93,6 +93,19 @@ class ReferenceMotion:
     hand_state: np.ndarray
     object_pose: np.ndarray | None
 
+    def crop(self, start: int, stop: int | None = None) -> ReferenceMotion:
+        """Frames ``start:stop`` of this motion (the root terms are per frame, so they carry over)."""
+        sl = slice(start, stop)
+        return ReferenceMotion(
+            hz=self.hz,
+            joint_pos=self.joint_pos[sl],
+            root_pos=self.root_pos[sl],
+            root_quat=self.root_quat[sl],
+            root=self.root[sl],
+            hand_state=self.hand_state[sl],
+            object_pose=None if self.object_pose is None else self.object_pose[sl],
+        )
+
     @property
     def num_frames(self) -> int:
         """Number of frames T."""

@@ -10,10 +10,10 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 import redis
-from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request, Response
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, Response
 
 from protos.api import ErrorBody
-from protos.api_trainer import TrainJobRequest, TrainJobStatus
+from protos.api_trainer import TrainCurve, TrainJobRequest, TrainJobStatus
 from services.common.app import create_app as create_service_app
 from services.common.app import settings_dependency, store_service
 from services.common.artifacts import validate_artifact_id
@@ -87,6 +87,36 @@ def download_policy(job_id: str, jobs: JobsDep) -> Response:
         ) from None
     headers = {"Content-Disposition": f'attachment; filename="{job_id}-policy.zip"'}
     return Response(data, media_type="application/zip", headers=headers)
+
+
+@router.get("/{job_id}/curve", response_model=TrainCurve, responses=_NOT_FOUND)
+def get_curve(
+    job_id: str, jobs: JobsDep, max_points: Annotated[int, Query(ge=2, le=10_000)] = 200
+) -> TrainCurve:
+    """The learning curve (reward, success ratio, control error per iteration), subsampled."""
+    validate_artifact_id(job_id, "job_id")
+    try:
+        return jobs.curve(job_id, max_points)
+    except KeyError:
+        raise _missing(job_id) from None
+
+
+@router.get(
+    "/{job_id}/video",
+    response_class=Response,
+    responses={200: {"content": {"image/gif": {}}}, 409: {"model": ErrorBody}, **_NOT_FOUND},
+)
+def download_video(job_id: str, jobs: JobsDep) -> Response:
+    """The evaluation rollout GIF (a job submitted with ``video: true``, once it finished)."""
+    validate_artifact_id(job_id, "job_id")
+    if jobs.get(job_id) is None:
+        raise _missing(job_id)
+    path = jobs.video_path(job_id)
+    if not path.is_file():
+        raise HTTPException(
+            409, {"message": f"job {job_id!r} has no rollout video", "code": "conflict", "field": "job_id"}
+        )
+    return Response(path.read_bytes(), media_type="image/gif")
 
 
 @router.delete("/{job_id}", response_model=TrainJobStatus, responses=_NOT_FOUND)

@@ -44,6 +44,20 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--save-interval", type=int, default=50, help="checkpoint every N iterations (default 50)"
     )
     tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument(
+        "--goal-focus",
+        type=float,
+        default=None,
+        help="fraction of episodes started shortly before t_g (default 0.5; 1 = only those)",
+    )
+    tr.add_argument(
+        "--goal-lead-s",
+        type=float,
+        nargs=2,
+        metavar=("LO", "HI"),
+        default=None,
+        help="lead of a goal-focused start before t_g, s (default 0.7 2.5)",
+    )
     tr.set_defaults(func=_train)
 
     ev = tsub.add_parser("eval", help="success ratio + control error over randomised envs (JSON + table)")
@@ -90,6 +104,15 @@ def _bank(path: Path):  # type: ignore[no-untyped-def]
     return ReferenceBank.from_trajectories(load_trajectories(path), CONTROL_HZ)
 
 
+def _goal_sampling(args: argparse.Namespace) -> dict[str, object]:
+    out: dict[str, object] = {}
+    if args.goal_focus is not None:
+        out["goal_focus"] = args.goal_focus
+    if args.goal_lead_s is not None:
+        out["goal_lead_s"] = tuple(args.goal_lead_s)
+    return out
+
+
 def _train(args: argparse.Namespace) -> int:
     from services.trainer.tasks import make_task
 
@@ -104,7 +127,7 @@ def _train(args: argparse.Namespace) -> int:
     from services.trainer.train import Progress, RunnerConfig, train
 
     torch.set_num_threads(1)
-    env_cfg = EnvConfig(threads=_positive("threads", args.threads))
+    env_cfg = EnvConfig(threads=_positive("threads", args.threads), **_goal_sampling(args))
     runner_cfg = RunnerConfig(
         num_steps_per_env=_positive("steps_per_env", args.steps_per_env),
         save_interval=_positive("save_interval", args.save_interval),
@@ -120,7 +143,7 @@ def _train(args: argparse.Namespace) -> int:
     runner = train(task, bank, args.out, iterations, num_envs, env_cfg, runner_cfg, on_progress=report)
     meta = {"iterations": iterations, "num_envs": num_envs, "references": str(args.references)}
     paths = export_policy(
-        runner.alg.get_policy(), task.name, env_cfg, bank.motions[0], args.out / "policy", meta
+        runner.alg.get_policy(), task.name, env_cfg, runner.env.export_reference(), args.out / "policy", meta
     )
     print(json.dumps({"run": str(args.out), "policy": {k: str(v) for k, v in paths.items()}}))
     return 0

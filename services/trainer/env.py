@@ -26,9 +26,10 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 from protos.embodiment import DOF27_JOINT_INDICES, NUM_JOINTS, g1
+from protos.errors import InvalidInput
 from protos.observations import ObsSources, build_observation
 from protos.policy import CONTROL_HZ, DEFAULT_OBSERVATION, OBSERVATION_TERMS, ActionOffset, ObsTerm
-from protos.reference_motion import ReferenceWindow, offsets_in_frames
+from protos.reference_motion import ReferenceMotion, ReferenceWindow, offsets_in_frames
 from protos.rotations import quat_mul_np, quat_to_mat_np
 from services.trainer.mdp import rewards as rw
 from services.trainer.mdp import terminations as tm
@@ -92,6 +93,18 @@ class EnvConfig:
     that reaches t_g, and a policy still learning to balance rarely survives seconds of lead-in."""
     goal_lead_s: tuple[float, float] = (0.7, 2.5)
     """Range of the lead before t_g of a goal-focused start, s (uniform)."""
+
+    def __post_init__(self) -> None:
+        """Reject settings that cannot be sampled.
+
+        Raises:
+            InvalidInput: ``goal_focus`` outside [0, 1] or ``goal_lead_s`` not 0 < lo ≤ hi.
+        """
+        if not 0.0 <= self.goal_focus <= 1.0:
+            raise InvalidInput("goal_focus", f"must be in [0, 1], got {self.goal_focus}")
+        lo, hi = self.goal_lead_s
+        if not 0.0 < lo <= hi:
+            raise InvalidInput("goal_lead_s", f"must be 0 < lo <= hi, got ({lo}, {hi})")
 
     def action_scales(self) -> np.ndarray:
         """(27,) rad per unit action of the action joints."""
@@ -357,6 +370,19 @@ class G1TrackingEnv(VecEnv):
         pos = self.control[i, self._mocap_pos0 : self._mocap_pos0 + 3 * m].reshape(m, 3)
         quat = self.control[i, self._mocap_quat0 : self._mocap_quat0 + 4 * m].reshape(m, 4)
         return pos.copy(), quat.copy()
+
+    def export_reference(self) -> ReferenceMotion:
+        """The reference the gateway should play: clip 0, from where its episodes start.
+
+        With every episode goal-focused (``goal_focus`` 1) the policy never learnt the lead-in
+        before ``t_g − goal_lead_s[1]``, so the clip is cropped to start there.
+        """
+        motion = self.bank.motions[0]
+        goal = int(self._clip_goal[0])
+        if self.env_cfg.goal_focus < 1.0 or goal <= 0:
+            return motion
+        start = max(0, goal - round(self.env_cfg.goal_lead_s[1] * self.hz))
+        return motion.crop(start)
 
     # ------------------------------------------------------------------ MDP
 

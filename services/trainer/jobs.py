@@ -13,9 +13,10 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import redis
 
-from protos.api_trainer import TrainJobRequest, TrainJobStatus
+from protos.api_trainer import CurvePoint, TrainCurve, TrainJobRequest, TrainJobStatus
 from protos.errors import InvalidInput
 from protos.jobs import JobState, JobStatus
 from services.common.artifacts import ArtifactKind, ArtifactStore
@@ -23,7 +24,12 @@ from services.common.queue import JobQueue
 from services.common.settings import resolve_data_path
 from services.trainer.config import QUEUE_KIND, TrainerSettings
 
-__all__ = ["TrainJobs"]
+__all__ = ["EVAL_FILE", "VIDEO_FILE", "TrainJobs"]
+
+EVAL_FILE = "eval.json"
+"""The post-training evaluation in a job's run directory."""
+VIDEO_FILE = "eval.gif"
+"""The evaluation rollout of a job's run directory."""
 
 
 class TrainJobs:
@@ -73,6 +79,7 @@ class TrainJobs:
             raise KeyError(job_id)
         last = _last_progress(self.run_dir(job_id) / "progress.jsonl")
         done = state.status == JobStatus.SUCCEEDED and (self.policy_dir(job_id) / "policy.pt.json").is_file()
+        evaluation = _read_json(self.run_dir(job_id) / EVAL_FILE) if done else None
         return TrainJobStatus(
             id=job_id,
             status=state.status,
@@ -87,7 +94,29 @@ class TrainJobs:
             message=state.message,
             error=state.error,
             policy_url=f"/v1/jobs/{job_id}/policy" if done else None,
+            evaluation=evaluation,
+            video_url=f"/v1/jobs/{job_id}/video" if done and self.video_path(job_id).is_file() else None,
         )
+
+    def video_path(self, job_id: str) -> Path:
+        """Where the job's evaluation rollout GIF is written."""
+        return self.run_dir(job_id) / VIDEO_FILE
+
+    def curve(self, job_id: str, max_points: int = 200) -> TrainCurve:
+        """The job's learning curve, evenly subsampled to ``max_points`` (the last one kept).
+
+        Raises:
+            KeyError: No such job.
+        """
+        if self.queue.get(job_id) is None:
+            raise KeyError(job_id)
+        rows = _progress_rows(self.run_dir(job_id) / "progress.jsonl")
+        total = len(rows)
+        if len(rows) > max_points:
+            keep = np.unique(np.linspace(0, len(rows) - 1, max_points).round().astype(int))
+            rows = [rows[i] for i in keep]
+        points = [CurvePoint.model_validate(r) for r in rows]
+        return TrainCurve(id=job_id, iterations=total, points=points)
 
     def get(self, job_id: str) -> JobState | None:
         """The raw queue state."""
@@ -121,6 +150,26 @@ class TrainJobs:
                 if path.is_file():
                     zf.write(path, arcname=path.name)
         return buf.getvalue()
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return dict(json.loads(path.read_text()))
+    except (OSError, ValueError):
+        return None
+
+
+def _progress_rows(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue  # a line cut by a killed writer
+        rows.append({k: row.get(k) for k in CurvePoint.model_fields if k in row})
+    return rows
 
 
 def _last_progress(path: Path) -> dict[str, Any]:

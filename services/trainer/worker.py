@@ -8,6 +8,7 @@ policy into ``policies/<job id>/`` (written to a staging directory, then renamed
 
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 import signal
@@ -23,7 +24,7 @@ from services.common.queue import JobContext, Worker
 from services.common.redis_server import connect
 from services.common.settings import load_settings
 from services.trainer.config import TrainerSettings
-from services.trainer.jobs import TrainJobs
+from services.trainer.jobs import EVAL_FILE, TrainJobs
 
 __all__ = ["TrainHandler", "run_worker"]
 
@@ -63,7 +64,12 @@ class TrainHandler:
         task = make_task(str(p.get("task")))
         iterations = int(p["iterations"])
         bank = ReferenceBank.from_trajectories(load_trajectories(self.references(p)), CONTROL_HZ)
-        env_cfg = EnvConfig(threads=self.threads)
+        goal: dict[str, Any] = {}
+        if p.get("goal_focus") is not None:
+            goal["goal_focus"] = float(p["goal_focus"])
+        if p.get("goal_lead_s") is not None:
+            goal["goal_lead_s"] = (float(p["goal_lead_s"][0]), float(p["goal_lead_s"][1]))
+        env_cfg = EnvConfig(threads=self.threads, **goal)
         runner_cfg = RunnerConfig(
             num_steps_per_env=s.steps_per_env, save_interval=s.save_interval, seed=int(p.get("seed", 0))
         )
@@ -99,11 +105,48 @@ class TrainHandler:
             "num_envs": int(p["num_envs"]),
             "seed": p.get("seed"),
         }
-        export_policy(runner.alg.get_policy(), task.name, env_cfg, bank.motions[0], staging, meta)
+        export_policy(
+            runner.alg.get_policy(), task.name, env_cfg, runner.env.export_reference(), staging, meta
+        )
         shutil.rmtree(out, ignore_errors=True)
         staging.rename(out)
-        ctx.progress(1.0, "exported")
-        return {"policy": f"{ArtifactKind.POLICIES.value}/{job.id}", "iterations": iterations}
+        result: dict[str, Any] = {
+            "policy": f"{ArtifactKind.POLICIES.value}/{job.id}",
+            "iterations": iterations,
+        }
+        if int(p.get("eval_envs") or 0) > 0:
+            result["evaluation"] = self._evaluate(job, ctx, task, bank, env_cfg)
+        ctx.progress(1.0, "exported" + (" and evaluated" if "evaluation" in result else ""))
+        return result
+
+    def _evaluate(self, job: JobState, ctx: JobContext, task: Any, bank: Any, env_cfg: Any) -> dict[str, Any]:
+        """Evaluate the exported policy; writes ``eval.json`` (and ``eval.gif``) into the run."""
+        from services.common.render import RenderUnavailable
+        from services.trainer.evaluate import evaluate_policy
+
+        p = job.payload
+        ctx.progress(0.99, f"evaluating over {p['eval_envs']} environments")
+        lead = p.get("eval_start_lead_s")
+        video = self.jobs.video_path(job.id) if p.get("video") else None
+        kwargs = {"start_lead_s": None if lead is None else float(lead), "seed": int(p.get("seed", 0))}
+        try:
+            res = evaluate_policy(
+                self.jobs.policy_dir(job.id),
+                task,
+                bank,
+                int(p["eval_envs"]),
+                env_cfg=env_cfg,
+                video=video,
+                **kwargs,
+            )
+        except RenderUnavailable as exc:  # no offscreen GL here: evaluate without the video
+            logger.warning("job %s: no rollout video (%s)", job.id, exc)
+            res = evaluate_policy(
+                self.jobs.policy_dir(job.id), task, bank, int(p["eval_envs"]), env_cfg=env_cfg, **kwargs
+            )
+        record = res.to_json()
+        (self.jobs.run_dir(job.id) / EVAL_FILE).write_text(json.dumps(record) + "\n")
+        return record
 
 
 def run_worker(threads: int | None = None, settings: TrainerSettings | None = None) -> int:

@@ -99,6 +99,11 @@ def wait_for(what: str, predicate: Any, logs: list[Path]) -> Any:
         ({"task": "punch", "references": "refs", "num_envs": -1}, "body.num_envs"),
         ({"task": "punch", "references": "/etc"}, "references"),
         ({"task": "punch", "references": "missing"}, "references"),
+        ({"task": "punch", "references": "refs", "video": True}, "body"),
+        ({"task": "punch", "references": "refs", "goal_focus": 1.5}, "body.goal_focus"),
+        ({"task": "punch", "references": "refs", "goal_lead_s": [2.0, 1.0]}, "body.goal_lead_s"),
+        ({"task": "punch", "references": "refs", "eval_envs": -1}, "body.eval_envs"),
+        ({"task": "none", "references": "refs", "eval_envs": 2, "eval_start_lead_s": 1.0}, "body"),
     ],
 )
 def test_bad_requests_get_4xx_naming_the_field(client: TestClient, body: dict[str, Any], field: str) -> None:
@@ -110,6 +115,8 @@ def test_bad_requests_get_4xx_naming_the_field(client: TestClient, body: dict[st
 def test_unknown_jobs(client: TestClient) -> None:
     assert client.get("/v1/jobs/nope").status_code == 404
     assert client.get("/v1/jobs/nope/policy").status_code == 404
+    assert client.get("/v1/jobs/nope/curve").status_code == 404
+    assert client.get("/v1/jobs/nope/video").status_code == 404
     assert client.delete("/v1/jobs/nope").status_code == 404
     assert client.get("/v1/jobs/..%2Fetc").status_code in (404, 422)
 
@@ -125,6 +132,13 @@ def test_job_survives_a_killed_worker_and_yields_a_policy(
     client: TestClient, env: dict[str, Any], tmp_path: Path
 ) -> None:
     body = {"task": "punch", "references": "refs", "iterations": 40, "num_envs": 4, "job_id": "punch-1"}
+    body |= {
+        "goal_focus": 1.0,
+        "goal_lead_s": [0.6, 1.2],
+        "eval_envs": 3,
+        "eval_start_lead_s": 1.0,
+        "video": True,
+    }
     resp = client.post("/v1/jobs", json=body)
     assert resp.status_code == 202, resp.text
     assert client.post("/v1/jobs", json=body).json()["id"] == "punch-1"  # idempotent
@@ -152,7 +166,7 @@ def test_job_survives_a_killed_worker_and_yields_a_policy(
             logs,
         )
         # a running job is cancelled at its next iteration; the worker stays up
-        client.post("/v1/jobs", json=body | {"job_id": "punch-2", "iterations": 1000})
+        client.post("/v1/jobs", json=body | {"job_id": "punch-2", "iterations": 1000, "video": False})
         wait_for(
             "the second job to run",
             lambda: (client.get("/v1/jobs/punch-2").json()["iteration"] or 0) >= 1,
@@ -184,3 +198,19 @@ def test_job_survives_a_killed_worker_and_yields_a_policy(
     }
     loaded = load_policy(out, g1(), 50.0)
     assert loaded.meta.task == "punch" and loaded.meta.meta["job_id"] == "punch-1"
+    assert loaded.meta.action_offset == "reference"
+    # every episode was goal-focused: the exported reference starts 1.2 s (60 frames) before t_g
+    assert loaded.reference is not None and loaded.reference.num_frames < 400
+
+    evaluation = done["evaluation"]
+    assert evaluation["episodes"] == 3 and evaluation["start_lead_s"] == 1.0
+    assert 0.0 <= evaluation["success_ratio"] <= 1.0
+    gif = client.get(done["video_url"])
+    assert gif.status_code == 200 and gif.headers["content-type"] == "image/gif"
+    assert gif.content[:6] in (b"GIF87a", b"GIF89a")
+    curve = client.get("/v1/jobs/punch-1/curve", params={"max_points": 10}).json()
+    assert curve["iterations"] == 40 and len(curve["points"]) == 10
+    assert curve["points"][0]["iteration"] == 0 and curve["points"][-1]["iteration"] == 39
+    assert all(p["env_steps"] > 0 and p["mean_reward"] >= 0.0 for p in curve["points"])
+    assert client.get("/v1/jobs/punch-1/curve", params={"max_points": 1}).status_code == 422
+    assert client.get("/v1/jobs/punch-2/video").status_code == 409
