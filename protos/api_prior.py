@@ -34,11 +34,14 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from protos.embodiment import FEATURE_KEYPOINT_NAMES
+from protos.embodiment import FEATURE_KEYPOINT_NAMES, JOINT_NAMES
+from protos.errors import InvalidInput
 from protos.motion import FEATURE_FPS, MAX_FRAMES
 from protos.tasks import FilterSpec, TaskName
+from protos.trajectory import RobotTrajectory
 
 __all__ = [
     "BATCH_MANIFEST_SCHEMA",
@@ -68,6 +71,7 @@ __all__ = [
     "TaskList",
     "TrajectoryArrays",
     "TrajectoryPage",
+    "batch_item_trajectory",
     "num_frames_of",
 ]
 
@@ -429,3 +433,27 @@ class TrajectoryPage(BaseModel):
     next_offset: int | None
     """Offset of the next page, None at the end."""
     items: list[BatchTrajectory]
+
+
+def batch_item_trajectory(item: dict[str, Any], where: str) -> RobotTrajectory:
+    """A ``BatchTrajectory`` JSON item as a RobotTrajectory (instance in ``meta["task"]``).
+
+    Raises:
+        InvalidInput: A missing or malformed field (``where`` names the item).
+    """
+    try:
+        arrays = item["trajectory"]
+        hands = arrays.get("hand_state")
+        return RobotTrajectory(
+            fps=float(arrays["fps"]),
+            joint_names=tuple(arrays.get("joint_names") or JOINT_NAMES),
+            root_pos=np.asarray(arrays["root_pos"], dtype=np.float64),
+            root_quat=np.asarray(arrays["root_quat"], dtype=np.float64),
+            joint_pos=np.asarray(arrays["joint_pos"], dtype=np.float64),
+            hand_state=None if hands is None else np.asarray(hands, dtype=np.float64),
+            text=str(arrays.get("text", "")),
+            source=f"prior batch item {item.get('index')}",
+            meta={"task": item.get("instance"), "filters": item.get("filters", [])},
+        )
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise InvalidInput(where, f"malformed batch item ({type(exc).__name__}: {exc})") from None

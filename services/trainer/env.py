@@ -35,7 +35,7 @@ from services.trainer.mdp import rewards as rw
 from services.trainer.mdp import terminations as tm
 from services.trainer.mdp.view import StepView
 from services.trainer.references import AdaptivePhaseSampler, ReferenceBank
-from services.trainer.scene import build_scene_model
+from services.trainer.scene import KEY_BODIES, build_scene_model
 from services.trainer.tasks.base import TaskConfig
 
 __all__ = ["EnvConfig", "G1TrackingEnv", "policy_observation_terms"]
@@ -181,6 +181,12 @@ class G1TrackingEnv(VecEnv):
         self.offsets = offsets_in_frames(self.hz)
         self.max_episode_length = round(task.episode_s * self.hz)
         self.sampler = AdaptivePhaseSampler(bank, seed=seed)
+        unknown = [b for b in task.termination_end_effectors if b not in KEY_BODIES]
+        if unknown:
+            raise InvalidInput(
+                "termination_end_effectors", f"not key bodies: {unknown} (known: {KEY_BODIES})"
+            )
+        self._end_effectors = tuple(KEY_BODIES.index(b) for b in task.termination_end_effectors)
         self._clip_goal = np.array(
             [
                 task.episode(
@@ -411,7 +417,8 @@ class G1TrackingEnv(VecEnv):
     def _terminated(self, v: StepView) -> np.ndarray:
         task = self.task
         out = tm.root_height(v, task.termination_height_m) | tm.root_tilt(v, task.termination_tilt)
-        out |= tm.end_effector_height(v, task.termination_end_effector_m)
+        if self._end_effectors:
+            out |= tm.end_effector_height(v, task.termination_end_effector_m, self._end_effectors)
         if task.termination_contact_clearance_m is not None:
             out |= tm.bad_floor_contact(v, task.termination_contact_clearance_m)
         return out.numpy() | ~np.isfinite(self.state).all(axis=1)

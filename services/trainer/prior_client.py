@@ -17,14 +17,11 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any
 
 import httpx
-import numpy as np
 
-from protos.embodiment import JOINT_NAMES
+from protos.api_prior import batch_item_trajectory as trajectory_of_item
 from protos.errors import InvalidInput
-from protos.trajectory import RobotTrajectory
 from services.common.artifacts import validate_artifact_id
 
 __all__ = ["PAGE_LIMIT", "fetch_batch", "trajectory_of_item"]
@@ -35,30 +32,6 @@ PAGE_LIMIT = 64
 """Trajectories per page request."""
 MAX_PAGES = 10_000
 """Guard against a server whose pagination never ends."""
-
-
-def trajectory_of_item(item: dict[str, Any], where: str) -> RobotTrajectory:
-    """A ``BatchTrajectory`` JSON item as a RobotTrajectory (instance in ``meta["task"]``).
-
-    Raises:
-        InvalidInput: A missing or malformed field (``where`` names the item).
-    """
-    try:
-        arrays = item["trajectory"]
-        hands = arrays.get("hand_state")
-        return RobotTrajectory(
-            fps=float(arrays["fps"]),
-            joint_names=tuple(arrays.get("joint_names") or JOINT_NAMES),
-            root_pos=np.asarray(arrays["root_pos"], dtype=np.float64),
-            root_quat=np.asarray(arrays["root_quat"], dtype=np.float64),
-            joint_pos=np.asarray(arrays["joint_pos"], dtype=np.float64),
-            hand_state=None if hands is None else np.asarray(hands, dtype=np.float64),
-            text=str(arrays.get("text", "")),
-            source=f"prior batch item {item.get('index')}",
-            meta={"task": item.get("instance"), "filters": item.get("filters", [])},
-        )
-    except (KeyError, TypeError, AttributeError) as exc:
-        raise InvalidInput(where, f"malformed batch item ({type(exc).__name__}: {exc})") from None
 
 
 def fetch_batch(prior_url: str, batch_id: str, cache_root: Path, timeout_s: float = 30.0) -> Path:

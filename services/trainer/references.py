@@ -37,11 +37,13 @@ __all__ = [
     "smooth_trajectory",
 ]
 
-DEFAULT_CUTOFF_HZ = 6.0
-"""Low-pass cutoff applied to references before tracking, Hz. Diffusion samples carry
-frame-to-frame jitter (the demo prior's Punch clips: joint speeds of 12–20 rad/s at the 95th
-percentile–max, 2.5× the second difference of retargeted mocap) that a PD-driven G1 cannot
-follow; human motion has little power above ~6 Hz."""
+DEFAULT_CUTOFF_HZ = 8.0
+"""Low-pass cutoff applied to references before tracking, Hz. The prior samples at 20 fps, and
+resampling to the 50 Hz control rate interpolates linearly, which leaves a velocity kink every
+2.5 frames that the PD loop turns into torque spikes; 8 Hz removes them (and sensor-rate jitter
+of retargeted mocap) while keeping a punch's reach (the demo Punch batch: the wrist's closest
+approach to its target moves by ≤ 6 mm, against 2–4 cm at 6 Hz). Clips at ≤ 16 fps pass unfiltered
+(the cutoff is at or above their Nyquist rate)."""
 
 logger = logging.getLogger(__name__)
 

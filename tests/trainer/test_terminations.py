@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from types import SimpleNamespace
 
+import pytest
 import torch
 
+from protos.errors import InvalidInput
+from services.trainer.env import G1TrackingEnv
 from services.trainer.mdp import terminations as tm
+from services.trainer.references import ReferenceBank
 from services.trainer.scene import KEY_BODIES
+from services.trainer.tasks import make_task
 
 
 def _view(heights: dict[str, float]) -> SimpleNamespace:
@@ -25,3 +31,20 @@ def test_bad_floor_contact_is_any_non_foot_body_at_the_floor() -> None:
     for body in ("pelvis", "torso_link", "left_knee_link", "right_elbow_link"):
         assert bool(tm.bad_floor_contact(_view({body: 0.03}))[0]), body
     assert not bool(tm.bad_floor_contact(_view({"left_knee_link": 0.03}), clearance=0.02)[0])
+
+
+def test_end_effector_height_checks_only_the_given_bodies() -> None:
+    ref = _view({})
+    raised = _view({"right_wrist_yaw_link": 1.2})  # 0.4 m above the reference
+    v = SimpleNamespace(key_pos=raised.key_pos, ref_key_pos=ref.key_pos)
+    assert bool(tm.end_effector_height(v)[0])
+    ankles = (KEY_BODIES.index("left_ankle_roll_link"), KEY_BODIES.index("right_ankle_roll_link"))
+    assert not bool(tm.end_effector_height(v, bodies=ankles)[0])
+    assert not bool(tm.end_effector_height(v, threshold=0.5)[0])
+
+
+def test_punch_terminates_on_the_ankles_only(bank: ReferenceBank) -> None:
+    assert make_task("punch").termination_end_effectors == ("left_ankle_roll_link", "right_ankle_roll_link")
+    assert "right_wrist_yaw_link" in make_task("pick").termination_end_effectors
+    with pytest.raises(InvalidInput, match="termination_end_effectors"):
+        G1TrackingEnv(replace(make_task("punch"), termination_end_effectors=("nose",)), bank, 1)

@@ -30,9 +30,14 @@ def root_tilt(v: StepView, threshold: float = 0.8) -> torch.Tensor:
     return torch.linalg.norm(_gravity_b(v.root_quat) - _gravity_b(v.ref_root_quat), dim=-1) > threshold
 
 
-def end_effector_height(v: StepView, threshold: float = 0.25) -> torch.Tensor:
-    """Any ankle or wrist height off the reference's by more than ``threshold`` m."""
-    idx = list(_END_EFFECTORS)
+def end_effector_height(
+    v: StepView, threshold: float = 0.25, bodies: tuple[int, ...] = _END_EFFECTORS
+) -> torch.Tensor:
+    """Any of ``bodies`` off the reference's height by more than ``threshold`` m.
+
+    ``bodies`` index ``scene.KEY_BODIES`` (default: the ankles and wrists).
+    """
+    idx = list(bodies)
     err = torch.abs(v.key_pos[:, idx, 2] - v.ref_key_pos[:, idx, 2])
     return torch.any(err > threshold, dim=-1)
 

@@ -118,7 +118,14 @@ class TaskConfig:
     termination_tilt: float = 0.8
     """Gravity-direction deviation that ends an episode."""
     termination_end_effector_m: float = 0.25
-    """Ankle/wrist height deviation that ends an episode, m."""
+    """End-effector height deviation that ends an episode, m."""
+    termination_end_effectors: tuple[str, ...] = (
+        "left_ankle_roll_link",
+        "right_ankle_roll_link",
+        "left_wrist_yaw_link",
+        "right_wrist_yaw_link",
+    )
+    """Key bodies whose height deviation ends an episode (BeyondMimic: ankles and wrists)."""
     termination_contact_clearance_m: float | None = 0.05
     """Pelvis, torso, knees, shoulders or elbows this close to the floor end an episode, m
     (``terminations.bad_floor_contact``); None disables it."""

@@ -31,13 +31,19 @@ class PunchTask(TaskConfig):
     name: str = "punch"
     reach_m: float = 0.05
     """λ of the appendix: success radius around the target, m."""
-    shaping_sigma_m: float = 0.1
-    """σ of the dense reach kernel, m."""
+    shaping_sigma_m: float = 0.2
+    """σ of the dense reach kernel, m (early in the window the wrist is 0.25–0.8 m from the target:
+    a 0.1 m kernel gave no gradient there)."""
     shaping_weight: float = 1.0
     """Weight of the dense kernel relative to the indicator (``task_weight`` scales both)."""
     target_size_m: float = 0.08
     """Edge of the marker (the prior's template)."""
     hz: float = 50.0
+    termination_end_effectors: tuple[str, ...] = ("left_ankle_roll_link", "right_ankle_roll_link")
+    """Ankles only: a sampled punch swings both arms faster than the G1's PD-driven arms follow
+    (shoulder kp 14 N·m/rad), and on the demo batch 60 of 64 episodes of a partly trained policy
+    ended on a wrist 0.25 m off its reference height within the second before t_g — where the
+    task is scored. The arms are held to the reference by the body-position reward instead."""
 
     def objects(self) -> tuple[SceneObject, ...]:
         """The target marker (mocap, no collisions)."""
