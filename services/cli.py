@@ -19,6 +19,7 @@ CLI_MODULES: tuple[str, ...] = (
     "services.prior.cli",
     "services.trainer.cli",
     "services.common.cli_up",
+    "services.demo.cli",
 )
 """Modules whose ``register(subparsers)`` adds commands; each imports lightly (no torch/JAX)."""
 

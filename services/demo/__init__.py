@@ -1,0 +1,1 @@
+"""``dreamctl demo``: the whole pipeline on the demo data, driven through the services' HTTP APIs."""
