@@ -3,6 +3,8 @@
 The loop (``train``) is written out: sample a mixture batch, diffuse at a uniform random step,
 predict x0 with the text dropped with probability ``text_dropout`` and random hints, masked MSE,
 AdamW step with gradient clipping, EMA, TensorBoard scalars, periodic checkpoints, resume.
+An optional ``on_step`` hook sees every step's loss and may ask for a checkpoint now (``"save"``)
+or for one and a stop (``"stop"``): the queued training job saves on a timer and stops on cancel.
 """
 
 from __future__ import annotations
@@ -10,8 +12,10 @@ from __future__ import annotations
 import copy
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -23,7 +27,7 @@ from services.prior.model import PRESETS, ControlledMotionModel, ModelConfig
 from services.prior.schedule import CosineSchedule, ScheduleConfig
 from services.prior.text_encoder import get_text_encoder
 
-__all__ = ["TRAIN_PRESETS", "TrainConfig", "TrainResult", "train"]
+__all__ = ["TRAIN_PRESETS", "StepAction", "StepHook", "TrainConfig", "TrainResult", "train"]
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +79,13 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
 ``tiny``: tests."""
 
 
+StepAction = Literal["save", "stop"]
+"""What a step hook may ask for: a checkpoint now, or a checkpoint and the end of training."""
+
+StepHook = Callable[[int, float], "StepAction | None"]
+"""``on_step(step, loss)`` after each optimiser step (``step`` counts from 1, resumes continue it)."""
+
+
 @dataclass
 class TrainResult:
     """Where training ended."""
@@ -82,6 +93,9 @@ class TrainResult:
     checkpoint: Path
     step: int
     losses: list[float] = field(default_factory=list)
+    """Loss of every step of this call (not of earlier, resumed-from runs)."""
+    stopped: bool = False
+    """Whether ``on_step`` stopped training before ``config.steps`` (a checkpoint was saved)."""
 
 
 def train(
@@ -94,8 +108,22 @@ def train(
     resume: bool = True,
     model_config: ModelConfig | None = None,
     progress: bool = True,
+    on_step: StepHook | None = None,
 ) -> TrainResult:
-    """Train (or resume) a prior into the checkpoint directory ``out``."""
+    """Train (or resume) a prior into the checkpoint directory ``out``.
+
+    Args:
+        out: Checkpoint directory; resumed from when it holds one and ``resume``.
+        datasets: Clips per dataset name.
+        weights: Mixture weight per dataset name.
+        mean: (263,) feature mean.
+        std: (263,) feature std.
+        config: Training options.
+        resume: Continue from the checkpoint in ``out`` (its step, weights, optimiser state).
+        model_config: Architecture (default: the preset ``config.model``).
+        progress: Show a progress bar.
+        on_step: Hook after each step; ``"save"`` saves a checkpoint now, ``"stop"`` saves and returns.
+    """
     if config.threads:
         torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
@@ -141,6 +169,7 @@ def train(
     bar = tqdm(total=config.steps, initial=step, desc="prior train", disable=not progress, unit="step")
     model.train()
     t0 = time.perf_counter()
+    stopped = False
     while step < config.steps:
         batch = sampler.batch(config.batch_size)
         B = batch.x0.shape[0]
@@ -170,7 +199,8 @@ def train(
             if writer is not None:
                 writer.add_scalar("train/loss", recent, step)
                 writer.add_scalar("train/steps_per_s", step / (time.perf_counter() - t0), step)
-        if step % config.checkpoint_every == 0 or step == config.steps:
+        action = on_step(step, losses[-1]) if on_step is not None else None
+        if step % config.checkpoint_every == 0 or step == config.steps or action is not None:
             save_checkpoint(
                 out,
                 model,
@@ -183,6 +213,9 @@ def train(
                 ema=None if ema is None else ema.state_dict(),
                 optimizer=opt,
             )
+        if action == "stop":
+            stopped = True
+            break
     bar.close()
     if writer is not None:
         writer.close()
@@ -190,4 +223,4 @@ def train(
         save_checkpoint(
             out, model, mean_t, std_t, sched.config, config.text_encoder, step, extra, optimizer=opt
         )
-    return TrainResult(out, step, losses)
+    return TrainResult(out, step, losses, stopped)

@@ -11,7 +11,7 @@ import torch
 
 from protos.errors import InvalidInput
 from services.prior.checkpoint import load_checkpoint, save_checkpoint
-from services.prior.train import TRAIN_PRESETS, train
+from services.prior.train import TRAIN_PRESETS, StepAction, train
 
 
 def test_tiny_model_learns_and_checkpoints_round_trip(feature_clips, feature_stats, tmp_path: Path) -> None:
@@ -45,3 +45,24 @@ def test_tiny_model_learns_and_checkpoints_round_trip(feature_clips, feature_sta
 def test_not_a_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(InvalidInput, match="checkpoint"):
         load_checkpoint(tmp_path)
+
+
+def test_step_hook_saves_and_stops_and_training_resumes(feature_clips, feature_stats, tmp_path: Path) -> None:
+    mean, std = feature_stats
+    cfg = replace(TRAIN_PRESETS["tiny"], steps=12, batch_size=4)  # tiny never saves on its own before the end
+    out = tmp_path / "ck"
+    seen: list[int] = []
+
+    def hook(step: int, loss: float) -> StepAction | None:
+        seen.append(step)
+        assert np.isfinite(loss)
+        actions: dict[int, StepAction] = {3: "save", 5: "stop"}
+        return actions.get(step)
+
+    result = train(out, {"g1": feature_clips}, {"g1": 1.0}, mean, std, cfg, progress=False, on_step=hook)
+    assert result.stopped and result.step == 5 and seen == [1, 2, 3, 4, 5]
+    assert load_checkpoint(out).step == 5
+    seen.clear()
+    rest = train(out, {"g1": feature_clips}, {"g1": 1.0}, mean, std, cfg, progress=False, on_step=hook)
+    assert not rest.stopped and rest.step == 12 and seen == list(range(6, 13))
+    assert load_checkpoint(out).step == 12
