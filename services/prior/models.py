@@ -1,4 +1,11 @@
-"""Registered prior checkpoints: resolve ``PATH|ID``, load each pipeline once, describe them."""
+"""The server's prior checkpoints: resolve ``PATH|ID``, find new ones in the store, load each once.
+
+Checkpoints given at start-up (``--checkpoint``, by id or path) come first, and the first is the
+default model. Any other *finished* prior checkpoint in ``<home>/checkpoints/<id>/`` — one that a
+training job committed (``POST /v1/trainings``) or ``dreamctl prior train`` wrote — is found by id
+when a request names it, and listed by :meth:`ModelRegistry.info`, without a restart. Checkpoints
+are immutable once committed, so a loaded pipeline is kept for the life of the process.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +14,7 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from protos.api_prior import ModelInfo
 from protos.errors import InvalidInput
@@ -16,7 +23,43 @@ from services.common.artifacts import ARTIFACT_ID_PATTERN, ArtifactKind, Artifac
 if TYPE_CHECKING:
     from services.prior.pipeline import PriorPipeline
 
-__all__ = ["ModelRegistry", "RegisteredModel", "resolve_checkpoint"]
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "ModelRegistry",
+    "RegisteredModel",
+    "is_finished_checkpoint",
+    "resolve_checkpoint",
+]
+
+CHECKPOINT_FORMAT = "dreamctl.prior_checkpoint/1"
+"""``format`` of a prior checkpoint's ``config.json`` (``services.prior.checkpoint``)."""
+
+_WEIGHTS = ("model.safetensors", "stats.safetensors")
+"""Files a checkpoint needs besides ``config.json`` to be sampled from."""
+
+
+def _config(path: Path) -> dict[str, Any] | None:
+    """The checkpoint's ``config.json``, or None when absent or not a JSON object."""
+    try:
+        cfg = json.loads((path / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return cfg if isinstance(cfg, dict) else None
+
+
+def is_finished_checkpoint(path: Path) -> bool:
+    """Whether ``path`` holds a prior checkpoint that finished training.
+
+    That is: a ``config.json`` of format :data:`CHECKPOINT_FORMAT`, the weights and statistics, and
+    a step at or past the training steps it records (a checkpoint saved mid-training is not one).
+    """
+    cfg = _config(path)
+    if cfg is None or cfg.get("format") != CHECKPOINT_FORMAT:
+        return False
+    if not all((path / name).is_file() for name in _WEIGHTS):
+        return False
+    planned = cfg.get("extra", {}).get("train", {}).get("steps")
+    return planned is None or int(cfg.get("step", 0)) >= int(planned)
 
 
 def resolve_checkpoint(store: ArtifactStore, value: str, field: str = "checkpoint") -> tuple[str, Path]:
@@ -50,7 +93,11 @@ class RegisteredModel:
 
 
 class ModelRegistry:
-    """The server's models: the first registered is the default; pipelines load on first use."""
+    """The server's models: start-up checkpoints first (the first is the default), then the store's.
+
+    Thread-safe: routes look models up on the event loop while the batcher loads pipelines in its
+    own thread.
+    """
 
     def __init__(self, store: ArtifactStore, checkpoints: Sequence[str]) -> None:
         models: dict[str, RegisteredModel] = {}
@@ -59,47 +106,81 @@ class ModelRegistry:
             if mid in models and models[mid].path != path:
                 raise InvalidInput(f"checkpoint[{i}]", f"two checkpoints are called {mid!r}")
             models[mid] = RegisteredModel(mid, path)
+        self.store = store
+        """Where new checkpoints are looked for (``<home>/checkpoints``)."""
         self.models = models
-        """Registered models by id, in registration order."""
+        """Known models by id: the start-up ones in order, then those found in the store."""
+        self.default: str | None = next(iter(models), None)
+        """Id of the default model: the first start-up checkpoint (None when none was given)."""
         self._pipelines: dict[str, PriorPipeline] = {}
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # guards ``models``: held briefly, also on the event loop
+        self._load_lock = threading.Lock()  # guards ``_pipelines``: held while a pipeline loads
 
-    @property
-    def default(self) -> str | None:
-        """Id of the default model (None when none is registered)."""
-        return next(iter(self.models), None)
+    def _find(self, model_id: str) -> RegisteredModel | None:
+        """Register ``<home>/checkpoints/<model_id>`` if it is a finished checkpoint (lock held)."""
+        if not ARTIFACT_ID_PATTERN.fullmatch(model_id):
+            return None
+        path = self.store.path(ArtifactKind.CHECKPOINTS, model_id)
+        if not is_finished_checkpoint(path):
+            return None
+        model = RegisteredModel(model_id, path.resolve())
+        self.models[model_id] = model
+        return model
 
     def get(self, model_id: str | None, field: str = "model") -> RegisteredModel:
-        """A registered model by id (the default for None).
+        """A model by id (the default for None), found in the store if not known yet.
 
         Raises:
-            InvalidInput: unknown id, or no model registered.
+            InvalidInput: unknown id, or None and no default model.
         """
-        mid = model_id or self.default
-        if mid is None or mid not in self.models:
-            known = ", ".join(self.models) or "none (start the server with --checkpoint)"
-            raise InvalidInput(field, f"unknown model {model_id!r}; registered: {known}")
-        return self.models[mid]
+        with self._lock:
+            if model_id is None:
+                if self.default is None:
+                    raise InvalidInput(
+                        field,
+                        "no model; train one with POST /v1/trainings, then name it in "
+                        f"{field.rsplit('.', 1)[-1]!r} (or start the server with --checkpoint)",
+                    )
+                return self.models[self.default]
+            found = self.models.get(model_id) or self._find(model_id)
+            if found is None:
+                known = ", ".join(self.models) or "none"
+                raise InvalidInput(
+                    field,
+                    f"unknown model {model_id!r}; known: {known} (a model of POST /v1/trainings is "
+                    "known once its training succeeded)",
+                )
+            return found
 
     def pipeline(self, model_id: str) -> PriorPipeline:
-        """The loaded pipeline of a registered model (loaded once, thread-safe)."""
+        """The loaded pipeline of a known model (loaded once, thread-safe)."""
         from services.prior.pipeline import load_pipeline
 
         with self._lock:
+            path = self.models[model_id].path
+        with self._load_lock:
             if model_id not in self._pipelines:
-                self._pipelines[model_id] = load_pipeline(self.models[model_id].path)
+                self._pipelines[model_id] = load_pipeline(path)
             return self._pipelines[model_id]
 
     def info(self) -> list[ModelInfo]:
-        """Descriptions for ``GET /v1/models`` (read from each ``config.json``, nothing loaded)."""
+        """Descriptions for ``GET /v1/models``: every known model and every finished one in the store.
+
+        Read from each ``config.json``; nothing is loaded.
+        """
+        with self._lock:
+            for mid in self.store.list(ArtifactKind.CHECKPOINTS):
+                if mid not in self.models:
+                    self._find(mid)
+            models = list(self.models.values())
         out = []
-        for mid, m in self.models.items():
-            cfg = json.loads((m.path / "config.json").read_text())
+        for m in models:
+            cfg = _config(m.path) or {}
             out.append(
                 ModelInfo(
-                    id=mid,
+                    id=m.id,
                     path=str(m.path),
-                    default=mid == self.default,
+                    default=m.id == self.default,
                     step=int(cfg.get("step", 0)),
                     text_encoder=str(cfg.get("text_encoder", "")),
                     config=dict(cfg.get("model", {})),
