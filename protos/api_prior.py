@@ -27,6 +27,11 @@ application/x-npz`` one ``.npz`` (:data:`PAGE_NPZ_SCHEMA`): ``index`` (P,), ``ro
 ``{batch, offset, limit, total, next_offset}``. A finished batch is an immutable artifact
 ``<home>/batches/<id>/`` (``manifest.json`` + ``trajectories/NNNNNN.npz`` RobotTrajectory files,
 each with its task instance in ``meta["task"]`` and its filter verdicts in ``meta["filters"]``).
+
+``POST /v1/trainings`` (:class:`PriorTrainRequest`) queues the training of a new prior on the
+``prior-train`` stream; ``GET /v1/trainings/{id}`` and ``DELETE /v1/trainings/{id}`` (cancel) are
+:class:`PriorTrainStatus`. A finished training is the checkpoint ``<home>/checkpoints/<model>/``,
+usable by id in ``model`` of the sampling and batch requests without restarting anything.
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from protos.embodiment import FEATURE_KEYPOINT_NAMES, JOINT_NAMES
 from protos.errors import InvalidInput
+from protos.jobs import JobStatus
 from protos.motion import FEATURE_FPS, MAX_FRAMES
 from protos.tasks import FilterSpec, TaskName
 from protos.trajectory import RobotTrajectory
@@ -47,6 +53,7 @@ __all__ = [
     "BATCH_MANIFEST_SCHEMA",
     "MAX_CONSTRAINTS",
     "MAX_LENGTH_S",
+    "MAX_LOSS_POINTS",
     "MAX_SAMPLES_PER_REQUEST",
     "NPZ_MEDIA_TYPE",
     "PAGE_NPZ_SCHEMA",
@@ -62,6 +69,8 @@ __all__ = [
     "KeypointName",
     "ModelInfo",
     "ModelList",
+    "PriorTrainRequest",
+    "PriorTrainStatus",
     "ReturnField",
     "SampleRequest",
     "SampleResponse",
@@ -69,6 +78,7 @@ __all__ = [
     "SampleTimings",
     "TaskInfo",
     "TaskList",
+    "TrainPresetName",
     "TrajectoryArrays",
     "TrajectoryPage",
     "batch_item_trajectory",
@@ -90,6 +100,8 @@ MAX_SAMPLES_PER_REQUEST = 16
 """Most samples one synchronous request may ask for (bigger jobs are batches); servers may set less."""
 MAX_CONSTRAINTS = 64
 """Most constraint entries per request."""
+MAX_LOSS_POINTS = 200
+"""Most ``[step, loss]`` points in a training status (the curve is subsampled to fit a report plot)."""
 
 KeypointName = Literal[FEATURE_KEYPOINT_NAMES]  # type: ignore[valid-type]
 """One of the 22 feature keypoints (``protos.embodiment.FEATURE_KEYPOINT_NAMES``)."""
@@ -97,12 +109,16 @@ GuidanceName = Literal["fast", "omnicontrol"]
 """Guidance presets (``services.prior.guidance.PRESETS``; a test keeps the two in step)."""
 ReturnField = Literal["trajectory", "keypoints", "features"]
 """What a sample answer carries besides its errors and verdicts."""
+TrainPresetName = Literal["demo", "paper", "tiny"]
+"""Training presets (``services.prior.train.TRAIN_PRESETS``; a test keeps the two in step)."""
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Xyz = tuple[Finite, Finite, Finite]
 Frame = Annotated[int, Field(ge=0, lt=MAX_FRAMES)]
 """A frame index of the longest clip (200 frames at 20 fps)."""
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
+_ID = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
+"""Artifact and job ids (``services.common.artifacts.ARTIFACT_ID_PATTERN``)."""
 
 
 def num_frames_of(length_s: float) -> int:
@@ -457,3 +473,75 @@ def batch_item_trajectory(item: dict[str, Any], where: str) -> RobotTrajectory:
         )
     except (KeyError, TypeError, AttributeError) as exc:
         raise InvalidInput(where, f"malformed batch item ({type(exc).__name__}: {exc})") from None
+
+
+class PriorTrainRequest(BaseModel):
+    """Body of ``POST /v1/trainings``: train a new prior on a robot-space dataset.
+
+    Example: ``{"dataset": "demo", "model": "demo-prior", "preset": "demo"}``.
+    """
+
+    model_config = _FROZEN
+
+    dataset: str = Field(pattern=_ID)
+    """Robot-space dataset id: ``<home>/datasets/<id>/`` as the retarget service builds it (its
+    ``train`` split is used; the dataset must exist: 422 naming ``body.dataset`` otherwise)."""
+    model: str = Field(pattern=_ID)
+    """Id of the checkpoint to create, ``<home>/checkpoints/<model>/`` (must not exist yet); the
+    ``model`` of later sampling and batch requests."""
+    preset: TrainPresetName = "demo"
+    """Training preset: model size and optimiser settings (``demo``: a 2-core CPU in ≤ 15 min;
+    ``paper``: the paper's model, for a GPU; ``tiny``: tests)."""
+    steps: int | None = Field(default=None, ge=1, le=1_000_000)
+    """Optimiser steps (None: the preset's)."""
+    batch_size: int | None = Field(default=None, ge=1, le=1024)
+    """Clips per batch (None: the preset's)."""
+    checkpoint_every: int | None = Field(default=None, ge=1, le=1_000_000)
+    """Steps between saved checkpoints, where a re-claimed job resumes (None: the preset's; the
+    worker also saves every ``DREAMCTL_PRIOR_TRAIN_SAVE_EVERY_S`` seconds)."""
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    """Seeds data order, noise, hints and dropout."""
+    job_id: str | None = Field(default=None, pattern=_ID)
+    """Idempotency key (default: the ``model`` id): the same request again returns the existing job."""
+
+
+class PriorTrainStatus(BaseModel):
+    """``GET /v1/trainings/{id}`` (also the answer of ``POST`` and ``DELETE``)."""
+
+    id: str
+    """Job id."""
+    status: JobStatus
+    """Queue status; ``succeeded`` means the checkpoint ``<home>/checkpoints/<model>/`` is committed."""
+    model: str
+    """Checkpoint id being created."""
+    dataset: str
+    """Dataset id trained on."""
+    preset: str
+    """Training preset."""
+    step: int = 0
+    """Last optimiser step reported (it continues, not restarts, when a re-claimed job resumes)."""
+    steps: int
+    """Optimiser steps in all."""
+    batch_size: int
+    """Clips per batch."""
+    loss: float | None = None
+    """Latest training loss (mean since the previous report), None before the first."""
+    losses: list[tuple[int, float]] = Field(default_factory=list, max_length=MAX_LOSS_POINTS)
+    """``[step, loss]`` pairs, in step order, subsampled to at most :data:`MAX_LOSS_POINTS` (the
+    latest always included)."""
+    metrics: dict[str, float] = Field(default_factory=dict)
+    """Summary of a finished training (``loss_first``, ``loss_last``, ``steps_per_s``); empty before."""
+    progress: float = Field(default=0.0, ge=0.0, le=1.0)
+    """Fraction done."""
+    attempts: int = 0
+    """Worker attempts so far (a re-claimed job resumes from its last saved checkpoint)."""
+    message: str = ""
+    """Latest progress message."""
+    error: str | None = None
+    """Last error (a bad dataset fails the job with the reason)."""
+    elapsed_s: float = 0.0
+    """Training time so far, s, summed over attempts."""
+    created_at: datetime | None = None
+    """When the job was submitted."""
+    finished_at: datetime | None = None
+    """When it reached a final status."""

@@ -2,8 +2,10 @@
 
 ``GET /v1/models``, ``GET /v1/tasks[/{name}]``, ``POST /v1/samples`` (dynamic batching,
 ``services.prior.batcher``), ``POST /v1/batches``, ``GET /v1/batches/{id}`` and
-``GET /v1/batches/{id}/trajectories``. Schemas: ``protos.api_prior``; batch work is done by
-``dreamctl prior worker`` processes, this process only talks to Redis and the store for batches.
+``GET /v1/batches/{id}/trajectories``, ``POST /v1/trainings``, ``GET`` and ``DELETE
+/v1/trainings/{id}``. Schemas: ``protos.api_prior``; batch work is done by ``dreamctl prior worker``
+processes and trainings by ``dreamctl prior train-worker`` processes: this process only talks to
+Redis and the store for them. A model a training commits is served by id at once.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ from protos.api_prior import (
     CreateBatchRequest,
     FilterResult,
     ModelList,
+    PriorTrainRequest,
+    PriorTrainStatus,
     SampleRequest,
     SampleResponse,
     TaskInfo,
@@ -58,6 +62,7 @@ from services.prior.serving import (
     trajectory_arrays,
 )
 from services.prior.tasks import TASKS, TaskTemplate
+from services.prior.trainings import TrainingConflict, TrainingsService
 from services.prior.web import mount_web
 
 __all__ = ["create_app", "router"]
@@ -84,9 +89,15 @@ def get_batches(request: Request, settings: SettingsDep) -> BatchesService:
     return store_service(request, "batches", BatchesService, settings)
 
 
+def get_trainings(request: Request, settings: SettingsDep) -> TrainingsService:
+    """The app's ``TrainingsService``, connected to Redis on first use."""
+    return store_service(request, "trainings", TrainingsService, settings)
+
+
 RegistryDep = Annotated[ModelRegistry, Depends(get_registry)]
 BatcherDep = Annotated[DynamicBatcher, Depends(get_batcher)]
 BatchesDep = Annotated[BatchesService, Depends(get_batches)]
+TrainingsDep = Annotated[TrainingsService, Depends(get_trainings)]
 
 router = APIRouter()
 
@@ -234,6 +245,61 @@ def get_batch_trajectories(
     if _wants_npz(request):
         return Response(_page_npz(page, rows), media_type=NPZ_MEDIA_TYPE)
     return Response(page.model_dump_json(), media_type="application/json")
+
+
+_TRAINING_NOT_FOUND: dict[int | str, dict[str, Any]] = {
+    404: {"model": ErrorBody, "description": "No such training"}
+}
+
+
+def _no_training(job_id: str) -> HTTPException:
+    return HTTPException(404, {"message": f"no training {job_id!r}", "code": "not_found", "field": "job_id"})
+
+
+@router.post(
+    "/trainings",
+    response_model=PriorTrainStatus,
+    status_code=202,
+    tags=["trainings"],
+    responses={
+        200: {"model": PriorTrainStatus, "description": "The same training exists"},
+        409: {"model": ErrorBody, "description": "Clashes with another training or checkpoint"},
+    },
+)
+def create_training(body: PriorTrainRequest, service: TrainingsDep, response: Response) -> PriorTrainStatus:
+    """Queue the training of a new prior (idempotent: the same request answers 200 with its job)."""
+    try:
+        job_id, created = service.submit(body)
+    except TrainingConflict as exc:
+        raise HTTPException(409, {"message": str(exc), "code": "conflict", "field": exc.field}) from None
+    if not created:
+        response.status_code = 200
+    return service.status(job_id)
+
+
+@router.get(
+    "/trainings/{job_id}", response_model=PriorTrainStatus, tags=["trainings"], responses=_TRAINING_NOT_FOUND
+)
+def get_training(job_id: str, service: TrainingsDep) -> PriorTrainStatus:
+    """Status, step, latest loss and the (subsampled) loss curve of a training."""
+    validate_artifact_id(job_id, "job_id")
+    try:
+        return service.status(job_id)
+    except KeyError:
+        raise _no_training(job_id) from None
+
+
+@router.delete(
+    "/trainings/{job_id}", response_model=PriorTrainStatus, tags=["trainings"], responses=_TRAINING_NOT_FOUND
+)
+def cancel_training(job_id: str, service: TrainingsDep) -> PriorTrainStatus:
+    """Cancel a queued or running training (its worker saves a checkpoint and stops)."""
+    validate_artifact_id(job_id, "job_id")
+    try:
+        service.cancel(job_id)
+        return service.status(job_id)
+    except KeyError:
+        raise _no_training(job_id) from None
 
 
 def _page_npz(page: TrajectoryPage, rows: list[tuple[int, Any]]) -> bytes:

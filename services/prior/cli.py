@@ -81,7 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_server(sub: argparse._SubParsersAction, ps: argparse._SubParsersAction) -> None:
-    """``serve prior``, ``prior worker`` and ``bench prior-server`` (docs/prior.md, "Prior server")."""
+    """``serve prior``, ``prior worker``, ``prior train-worker``, ``bench prior-server`` (docs/prior.md)."""
     from services.common.cli_groups import add_serve_arguments, subgroup
 
     serve = subgroup(sub, "serve", "run a service's HTTP API")
@@ -97,10 +97,14 @@ def _add_server(sub: argparse._SubParsersAction, ps: argparse._SubParsersAction)
     add_serve_arguments(p, default_port=8102)
     p.set_defaults(func=_serve)
 
-    w = ps.add_parser("worker", help="run reference-batch jobs from the prior-batch stream")
-    w.add_argument("--threads", type=int, help="torch threads")
-    w.add_argument("--max-jobs", type=int, help="exit after this many jobs (default: until SIGTERM)")
-    w.set_defaults(func=_worker)
+    for name, what, func in (
+        ("worker", "reference-batch jobs from the prior-batch stream", _worker),
+        ("train-worker", "prior trainings from the prior-train stream (POST /v1/trainings)", _train_worker),
+    ):
+        w = ps.add_parser(name, help=f"run {what}")
+        w.add_argument("--threads", type=int, help="torch threads")
+        w.add_argument("--max-jobs", type=int, help="exit after this many jobs (default: until SIGTERM)")
+        w.set_defaults(func=func)
 
     bench = subgroup(sub, "bench", "side-by-side benchmarks against named references")
     b = bench.add_parser(
@@ -140,6 +144,14 @@ def _worker(args: argparse.Namespace) -> int:
 
     settings = _settings_with(args, torch_threads=args.threads)
     run_worker(settings, max_jobs=args.max_jobs)  # type: ignore[arg-type]
+    return 0
+
+
+def _train_worker(args: argparse.Namespace) -> int:
+    from services.prior.train_worker import run_train_worker
+
+    settings = _settings_with(args, torch_threads=args.threads)
+    run_train_worker(settings, max_jobs=args.max_jobs)  # type: ignore[arg-type]
     return 0
 
 

@@ -11,10 +11,12 @@ from pydantic_settings import NoDecode
 from protos.api_prior import MAX_SAMPLES_PER_REQUEST
 from services.common.settings import CommonSettings
 
-__all__ = ["QUEUE_KIND", "PriorSettings"]
+__all__ = ["QUEUE_KIND", "TRAIN_QUEUE_KIND", "PriorSettings"]
 
 QUEUE_KIND = "prior-batch"
 """The job stream of reference batches (DESIGN.md: one stream per job kind)."""
+TRAIN_QUEUE_KIND = "prior-train"
+"""The job stream of prior trainings (``POST /v1/trainings``, ``dreamctl prior train-worker``)."""
 
 
 class PriorSettings(CommonSettings):
@@ -48,6 +50,13 @@ class PriorSettings(CommonSettings):
     """Attempts per batch job before it is dead-lettered."""
     block_ms: int = Field(default=2000, ge=10, le=60_000)
     """How long a worker's read waits for a job, ms (also how quickly it notices a stop signal)."""
+    train_save_every_s: float = Field(default=60.0, ge=1.0, le=86_400.0)
+    """A training job also saves its checkpoint this often, s, whatever the preset's step interval
+    (a re-claimed job resumes there): 60 s loses at most a minute of a killed worker's training
+    (the ``demo`` preset saves every 400 steps, ~6 min on a 2-core CPU) for one ~10 MB write of
+    weights, EMA and optimiser state (``demo`` model) a minute."""
+    train_cancel_poll_s: float = Field(default=1.0, ge=0.05, le=60.0)
+    """How often a training job checks whether it was cancelled (one Redis round trip), s."""
 
     jax_cache_dir: Path | None = None
     """JAX's persistent compilation cache (F_post and post-optimisation); None = ``<home>/cache/jax``,
