@@ -61,6 +61,12 @@ services:
     depends_on: [redis]
     deploy: { replicas: 1 }
 
+  prior-train-worker:   # POST /v1/trainings on prior-api: trains into /data/checkpoints/<model>
+    <<: *dreamctl
+    command: ["prior", "train-worker"]
+    depends_on: [redis]
+    deploy: { replicas: 1 }
+
   trainer-api:
     <<: *dreamctl
     command: ["serve", "trainer", "--host", "0.0.0.0", "--port", "8104"]

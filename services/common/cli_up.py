@@ -2,18 +2,24 @@
 
 Processes (each a ``dreamctl`` subcommand, so the same commands compose.yaml runs):
 
-====================  =============================================  =======================
-name                  command                                        when
-====================  =============================================  =======================
-retarget-api          ``serve retarget``                             always
-retarget-worker-<i>   ``retarget worker``                            ``--retarget-workers``
-prior-api             ``serve prior --checkpoint C``                 a prior checkpoint exists
-prior-worker-<i>      ``prior worker``                               with prior-api
-trainer-api           ``serve trainer``                              always
-trainer-worker-<i>    ``trainer worker``                             ``--trainer-workers``
-gateway               ``gateway run --listen tcp/127.0.0.1:Z``       always
-sim-robot             ``sim-robot --connect tcp/127.0.0.1:Z``        unless ``--no-sim``
-====================  =============================================  =======================
+======================  =============================================  =========================
+name                    command                                        when
+======================  =============================================  =========================
+retarget-api            ``serve retarget``                             always
+retarget-worker-<i>     ``retarget worker``                            ``--retarget-workers``
+prior-api               ``serve prior [--checkpoint C]``               always; ``--checkpoint``
+                                                                       when C exists
+prior-worker-<i>        ``prior worker``                               ``--prior-workers``
+prior-train-worker-<i>  ``prior train-worker``                         ``--prior-train-workers``
+trainer-api             ``serve trainer``                              always
+trainer-worker-<i>      ``trainer worker``                             ``--trainer-workers``
+gateway                 ``gateway run --listen tcp/127.0.0.1:Z``       always
+sim-robot               ``sim-robot --connect tcp/127.0.0.1:Z``        unless ``--no-sim``
+======================  =============================================  =========================
+
+C is ``--prior-checkpoint`` or ``<home>/checkpoints/demo-prior``. Without one the prior server
+starts with no default model: ``POST /v1/trainings`` trains one (on the train worker), and every
+finished checkpoint in ``<home>/checkpoints`` is served by id without a restart.
 
 All share ``DREAMCTL_HOME``, hence one embedded Redis (started here first) and one artifact store;
 the gateway and the simulated robot meet over Zenoh on loopback (multicast scouting off).
@@ -49,8 +55,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--base-port", type=int, help="ports from here on (default 8101/8102/8104/8040)")
     p.add_argument("--retarget-workers", type=int, default=2, help="retarget worker processes (default 2)")
     p.add_argument("--prior-workers", type=int, default=1, help="prior worker processes (default 1)")
+    p.add_argument(
+        "--prior-train-workers", type=int, default=1, help="prior train worker processes (default 1)"
+    )
     p.add_argument("--trainer-workers", type=int, default=1, help="trainer worker processes (default 1)")
-    p.add_argument("--prior-checkpoint", help="prior checkpoint (default <home>/checkpoints/demo-prior)")
+    p.add_argument(
+        "--prior-checkpoint", help="default prior model (default <home>/checkpoints/demo-prior if it exists)"
+    )
     p.add_argument("--zenoh-port", type=int, default=ZENOH_PORT, help="loopback Zenoh port (default 7448)")
     p.add_argument("--no-sim", action="store_true", help="do not start the MuJoCo sim robot")
     p.add_argument("--sim-task", default="none", help="scene of the sim robot (default none)")
@@ -59,7 +70,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _counts(args: argparse.Namespace) -> None:
-    for name in ("retarget_workers", "prior_workers", "trainer_workers"):
+    for name in ("retarget_workers", "prior_workers", "prior_train_workers", "trainer_workers"):
         v = getattr(args, name)
         if not 0 <= v <= 32:
             raise InvalidInput(f"--{name.replace('_', '-')}", f"must be in 0..32, got {v}")
@@ -113,11 +124,10 @@ def plan(args: argparse.Namespace, home: Path) -> tuple[list, list[tuple[str, st
         workers("retarget-worker", ("retarget", "worker"), args.retarget_workers)
 
     checkpoint = args.prior_checkpoint or str(home / "checkpoints" / "demo-prior")
-    if args.prior_checkpoint is None and not Path(checkpoint).exists():
-        why = f"no checkpoint at {checkpoint} (train one: dreamctl prior train, or pass --prior-checkpoint)"
-        skipped.append(("prior-api", why))
-    elif api("prior-api", ("serve", "prior"), ("--checkpoint", checkpoint)):
+    given = args.prior_checkpoint is not None or Path(checkpoint).exists()
+    if api("prior-api", ("serve", "prior"), ("--checkpoint", checkpoint) if given else ()):
         workers("prior-worker", ("prior", "worker"), args.prior_workers)
+        workers("prior-train-worker", ("prior", "train-worker"), args.prior_train_workers)
 
     n_trainer = len(specs)
     if api("trainer-api", ("serve", "trainer")):

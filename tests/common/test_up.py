@@ -67,7 +67,15 @@ def test_dry_run_lists_the_plan_and_bad_counts_are_refused(tmp_path: Path) -> No
     out = _cli("up", "--dry-run", "--retarget-workers", "3", "--base-port", "9100", home=tmp_path)
     assert out.returncode == 0, out.stderr
     assert "retarget-worker-3" in out.stdout and "http://127.0.0.1:9100" in out.stdout
-    assert "skipped   prior-api: no checkpoint" in out.stdout
+    assert "skipped" not in out.stdout, out.stdout
+    lines = {line.split()[0]: line for line in out.stdout.splitlines()}
+    assert "--checkpoint" not in lines["prior-api"], "no checkpoint yet: the server starts without one"
+    assert lines["prior-train-worker-1"].split()[1:] == ["dreamctl", "prior", "train-worker"]
+    (tmp_path / "checkpoints" / "demo-prior").mkdir(parents=True)
+    out = _cli("up", "--dry-run", "--prior-train-workers", "0", home=tmp_path)
+    lines = {line.split()[0]: line for line in out.stdout.splitlines()}
+    assert f"--checkpoint {tmp_path / 'checkpoints' / 'demo-prior'}" in lines["prior-api"]
+    assert "prior-worker-1" in lines and "prior-train-worker-1" not in lines
     bad = _cli("up", "--dry-run", "--retarget-workers", "99", home=tmp_path)
     assert bad.returncode == 2 and "--retarget-workers" in bad.stderr and "0..32" in bad.stderr
     bad = _cli("up", "--dry-run", "--base-port", "80", home=tmp_path)
@@ -80,6 +88,7 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
     base = _free_port_block(4)
     env = {**os.environ, "DREAMCTL_HOME": str(home), "PYTHONUNBUFFERED": "1"}
     args = ["up", "--retarget-workers", "1", "--trainer-workers", "0", "--no-sim", "--base-port", str(base)]
+    args += ["--prior-workers", "0", "--prior-train-workers", "0"]
     args += ["--zenoh-port", str(_free_port_block(1))]
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.cli", *args],
@@ -104,6 +113,7 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
                 break
         text = "".join(lines)
         assert "retarget-api       up" in text and "gateway            up" in text, text
+        assert "prior-api          up" in text, "a fresh home: the prior server starts with no checkpoint"
         assert {"retarget-api", "retarget-worker-1", "trainer-api", "gateway"} <= set(pids), text
         assert "NOT HEALTHY" not in text, text
 
