@@ -154,7 +154,7 @@ class TrainingHandler:
         final = self.service.model_dir(model)
         if final.exists():  # an earlier attempt committed it and lost its worker (else: a clash, failed)
             self.service.committed(job.id, model)
-            return self._result(job.id, model)
+            return self._result(model)
         cfg = replace(
             TRAIN_PRESETS[str(p["preset"])],
             steps=int(p["steps"]),
@@ -186,7 +186,7 @@ class TrainingHandler:
         ctx.progress(min(0.99, start / cfg.steps), f"training from step {start}/{cfg.steps}")
         result = train(checkpoint, datasets, weights, mean, std, cfg, progress=False, on_step=reporter)
         if result.stopped:
-            logger.info("training %s cancelled at step %d", job.id, result.step)
+            logger.info("training %s cancelled (or taken over) at step %d", job.id, result.step)
             return {"cancelled": True, "step": result.step}
         record = {
             "dataset": p["dataset"],
@@ -200,9 +200,10 @@ class TrainingHandler:
         for name in (*COMMITTED_FILES, "optim.safetensors", "optim.json"):  # tb/ and progress stay
             (checkpoint / name).unlink(missing_ok=True)
         ctx.progress(1.0, f"committed checkpoint {model}")
-        return self._result(job.id, model)
+        return self._result(model)
 
-    def _result(self, job_id: str, model: str) -> dict[str, Any]:
+    def _result(self, model: str) -> dict[str, Any]:
+        """The job's result, from the committed checkpoint's ``training.json``."""
         record = json.loads((self.service.model_dir(model) / "training.json").read_text())
         return {
             "model": model,

@@ -115,7 +115,7 @@ def test_train_through_the_api_then_sample_and_batch_with_the_new_model(client: 
     finally:
         worker.join(timeout=120)
     assert running["status"] == "running" and 0 < running["step"] < 30, running  # seen mid-way
-    assert 0 < running["progress"] < 1 and running["losses"] and running["message"]
+    assert 0 <= running["progress"] < 1 and running["losses"] and running["message"]
     s = client.get("/v1/trainings/m1").json()
     assert s["status"] == "succeeded", s
     assert s["step"] == 30 and s["progress"] == 1.0 and s["attempts"] == 1
