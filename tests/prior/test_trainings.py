@@ -285,3 +285,15 @@ def test_existing_checkpoint_and_unknown_ids(client: TestClient) -> None:
     assert s["step"] == 0
     r = client.post("/v1/samples", json={"text": "a person waves", "model": "taken"})
     assert r.status_code == 422 and "unknown model 'taken'" in r.json()["error"]["message"]
+
+
+def test_trainings_need_the_token_like_every_mutating_route(home: Path) -> None:
+    token = "t" * 32
+    with TestClient(create_app(settings_for(home, None, api_token=token))) as c:
+        body = TINY | {"model": "guarded"}
+        assert c.post("/v1/trainings", json=body).status_code == 401
+        assert c.delete("/v1/trainings/guarded").status_code == 401
+        assert c.get("/v1/trainings/guarded").status_code == 404  # reads stay open
+        auth = {"Authorization": f"Bearer {token}"}
+        assert c.post("/v1/trainings", json=body, headers=auth).status_code == 202
+        assert c.delete("/v1/trainings/guarded", headers=auth).json()["status"] == "cancelled"
