@@ -43,17 +43,16 @@ services:
     depends_on: [redis]
     deploy: { replicas: 2 }
 
-  prior-api:   # needs a checkpoint in the artifact volume: dreamctl prior train --out /data/checkpoints/demo-prior
+  prior-api:   # starts with no model; train one (POST /v1/trainings), then name it per request or
+    # make it the default with DREAMCTL_PRIOR_CHECKPOINTS in deploy/.env
     <<: *dreamctl
-    command: ["serve", "prior", "--checkpoint", "demo-prior", "--host", "0.0.0.0", "--port", "8102"]
+    command: ["serve", "prior", "--host", "0.0.0.0", "--port", "8102"]
     ports: ["8102:8102"]
     depends_on: [redis]
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8102/healthz')"]
       interval: 10s
       retries: 5
-    # On a GPU host (CUDA image) reserve a device:
-    # deploy: { resources: { reservations: { devices: [{ driver: nvidia, count: 1, capabilities: [gpu] }] } } }
 
   prior-worker:
     <<: *dreamctl
@@ -94,6 +93,24 @@ services:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8040/healthz')"]
       interval: 10s
       retries: 5
+
+  # GPU hosts: `docker compose --profile gpu up` adds CUDA workers (deploy/Dockerfile.cuda) that
+  # take jobs from the same streams as the CPU workers (scale those to 0 to use only the GPU).
+  retarget-worker-gpu:
+    <<: *dreamctl
+    build: { context: ., dockerfile: deploy/Dockerfile.cuda }
+    profiles: ["gpu"]
+    command: ["retarget", "worker"]
+    depends_on: [redis]
+    deploy: { resources: { reservations: { devices: [{ driver: nvidia, count: 1, capabilities: [gpu] }] } } }
+
+  prior-worker-gpu:
+    <<: *dreamctl
+    build: { context: ., dockerfile: deploy/Dockerfile.cuda }
+    profiles: ["gpu"]
+    command: ["prior", "worker"]
+    depends_on: [redis]
+    deploy: { resources: { reservations: { devices: [{ driver: nvidia, count: 1, capabilities: [gpu] }] } } }
 
 volumes:
   redis-data:

@@ -20,7 +20,7 @@ DREAMCTL = {n: s for n, s in SERVICES.items() if "build" in s}
 """Services built from this repository's Dockerfiles: each runs a ``dreamctl`` command."""
 SERVICE_KEYS = {
     "build", "image", "command", "env_file", "environment", "volumes", "ports", "depends_on",
-    "healthcheck", "deploy", "restart",
+    "healthcheck", "deploy", "restart", "profiles",
 }  # fmt: skip
 
 

@@ -94,6 +94,9 @@ def render_gif(
         CAMERA_ELEVATION_DEG,
         CAMERA_AZIMUTH_DEG,
     )
+    option = mujoco.MjvOption()
+    if not np.any(model.geom_group == 2):  # a model without visual meshes (the trainer's): show colliders
+        option.geomgroup[3] = 1
     frames = []
     try:
         for i, q in enumerate(qpos):
@@ -107,7 +110,7 @@ def render_gif(
                 data.mocap_pos[:], data.mocap_quat[:] = mocap[i]
             mujoco.mj_forward(model, data)
             camera.lookat[:] = data.xpos[max(body, 0)]
-            renderer.update_scene(data, camera)
+            renderer.update_scene(data, camera, scene_option=option)
             frames.append(Image.fromarray(renderer.render()).quantize(colors=128))
     finally:
         renderer.close()

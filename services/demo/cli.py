@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import re
 import signal
@@ -93,6 +94,7 @@ def _demo(args: argparse.Namespace) -> int:
     from services.demo.config import PRESETS
     from services.demo.run import STAGES, DemoError, DemoRun, Endpoints
 
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # one progress line per change, not per poll
     if args.preset not in PRESETS:
         raise InvalidInput("--preset", f"unknown preset {args.preset!r} (known: {', '.join(PRESETS)})")
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}", args.run_id):

@@ -99,7 +99,8 @@ class DemoRun:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.say_fn, self.poll_s = say, poll_s
         self.state_path = self.dir / "demo.json"
-        self.state: dict[str, Any] = {"run_id": run_id, "config": asdict(cfg), "stages": {}}
+        config = json.loads(json.dumps(asdict(cfg)))  # as it reads back from demo.json
+        self.state: dict[str, Any] = {"run_id": run_id, "config": config, "stages": {}}
         if self.state_path.is_file():
             saved = json.loads(self.state_path.read_text())
             if saved.get("config") == self.state["config"]:
@@ -323,18 +324,17 @@ class DemoRun:
         base = [sys.executable, "-m", "services.cli"]
         gif = self.dir / "sim_robot.gif"
         gif.unlink(missing_ok=True)
-        sim_cmd = [*base, "sim-robot", "--robot-id", robot_id, "--task", self.cfg.task]
-        sim_cmd += ["--listen", f"tcp/127.0.0.1:{zport}", "--video", str(gif)]
-        gw_cmd = [*base, "gateway", "run", "--robot-id", robot_id, "--connect", f"tcp/127.0.0.1:{zport}"]
+        # wired as `dreamctl up` wires them: the gateway listens, the sim robot connects (and retries)
+        gw_cmd = [*base, "gateway", "run", "--robot-id", robot_id, "--listen", f"tcp/127.0.0.1:{zport}"]
         gw_cmd += ["--host", "127.0.0.1", "--port", str(gport)]
+        sim_cmd = [*base, "sim-robot", "--robot-id", robot_id, "--task", self.cfg.task]
+        sim_cmd += ["--connect", f"tcp/127.0.0.1:{zport}", "--video", str(gif), "--video-fps", "12.5"]
+        sim_cmd += ["--hold-s", "2.0"]  # a gantry let go as the gateway's 2 s ramp-in ends
         logs = {name: (self.dir / f"{name}.log").open("wb") for name in ("sim_robot", "gateway")}
-        procs = {
-            "sim_robot": subprocess.Popen(
-                sim_cmd, env=env, stdout=logs["sim_robot"], stderr=subprocess.STDOUT
-            ),
-        }
+        out = subprocess.STDOUT
+        procs = {"gateway": subprocess.Popen(gw_cmd, env=env, stdout=logs["gateway"], stderr=out)}
         time.sleep(1.0)
-        procs["gateway"] = subprocess.Popen(gw_cmd, env=env, stdout=logs["gateway"], stderr=subprocess.STDOUT)
+        procs["sim_robot"] = subprocess.Popen(sim_cmd, env=env, stdout=logs["sim_robot"], stderr=out)
         status: dict[str, Any] = {}
         try:
             with httpx.Client(

@@ -57,7 +57,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--physics-hz", type=float, default=500.0, help="physics/PD rate, Hz")
     sim.add_argument("--state-hz", type=float, default=500.0, help="state rate, Hz (divides physics-hz)")
     sim.add_argument("--harness", action="store_true", help="fix the pelvis in the world (gantry)")
-    sim.add_argument("--video", type=Path, help="render offscreen into this .gif")
+    sim.add_argument(
+        "--hold-s",
+        type=float,
+        default=None,
+        help="hold the pelvis until this long after the first command, then release it (gantry let go)",
+    )
+    sim.add_argument("--video", type=Path, help="render the commanded part of the run into this .gif")
+    sim.add_argument("--video-fps", type=float, default=25.0, help="frame rate of the .gif (default 25)")
     sim.add_argument("--duration", type=float, help="stop after this many seconds")
     sim.add_argument("--stats-out", type=Path, help="write latency/loop statistics JSON here at exit")
     sim.add_argument("--acl", action="store_true", help="enforce the robot ACL: only 'gateway' commands")
@@ -218,6 +225,8 @@ def _sim_robot(args: argparse.Namespace) -> int:
         state_hz=args.state_hz,
         harness=args.harness,
         video=args.video,
+        video_fps=args.video_fps,
+        hold_s=args.hold_s,
     )
     from services.robot_gateway.scheduler import set_realtime
 

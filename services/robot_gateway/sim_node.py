@@ -49,7 +49,10 @@ class SimNodeConfig:
         cmd_timeout_s: Commands older than this are ignored (damping).
         harness: Fix the pelvis in the world (bring-up gantry).
         spin_us: Busy-wait before each physics deadline, µs.
-        video: Optional ``.gif`` to render into.
+        video: Optional ``.gif`` to render the commanded part of the run into (from the first
+            command received on).
+        video_fps: Frame rate of that GIF.
+        hold_s: Hold the pelvis until this long after the first command (``SimRobot``).
     """
 
     robot_id: str = "g1"
@@ -61,6 +64,8 @@ class SimNodeConfig:
     harness: bool = False
     spin_us: float = 100.0
     video: Path | None = None
+    video_fps: float = 25.0
+    hold_s: float | None = None
 
 
 class SimRobotNode:
@@ -80,7 +85,12 @@ class SimRobotNode:
         self.config = config
         self.keys = RobotKeys(config.robot_id)
         self.sim = SimRobot(
-            config.task, config.physics_hz, config.damping_kd, config.cmd_timeout_s, harness=config.harness
+            config.task,
+            config.physics_hz,
+            config.damping_kd,
+            config.cmd_timeout_s,
+            harness=config.harness,
+            hold_s=config.hold_s,
         )
         self.every = round(ratio)
         self.scheduler = DeadlineScheduler(
@@ -101,7 +111,7 @@ class SimRobotNode:
             subscribe_bytes(session, self.keys.cmd, self._on_cmd),
             subscribe_bytes(session, self.keys.estop, self._on_estop),
         ]
-        self.video = VideoRecorder(self.sim, config.video) if config.video else None
+        self.video = VideoRecorder(self.sim, config.video, fps=config.video_fps) if config.video else None
 
     def _on_cmd(self, payload: bytes) -> None:
         rx = time.monotonic_ns()
@@ -140,7 +150,7 @@ class SimRobotNode:
         while not self._stop.is_set() and (end is None or time.monotonic_ns() < end):
             sched.wait()
             sim.step(sched.tick_deadline_ns)
-            if self.video is not None:
+            if self.video is not None and self._last_cmd_seq:  # the commanded part of the run
                 self.video.capture(sched.tick_deadline_ns)
             if sched.stats.ticks % self.every == 0:
                 seq += 1

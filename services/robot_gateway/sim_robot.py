@@ -141,6 +141,7 @@ class SimRobot:
         cmd_timeout_s: float = 0.1,
         hand_time_constant_s: float = 0.1,
         harness: bool = False,
+        hold_s: float | None = None,
     ) -> None:
         """Build the model and reset to the ``knees_bent`` keyframe.
 
@@ -151,7 +152,14 @@ class SimRobot:
             cmd_timeout_s: A command older than this no longer drives the motors.
             hand_time_constant_s: Lag of the (unactuated) hands behind their command.
             harness: Hang the pelvis from the world (see :func:`build_model`).
+            hold_s: A bring-up gantry that lets go: the pelvis is held at its start pose (the
+                joints move freely under their commands) until this many seconds after the
+                first command, then released onto the floor. With the gateway's 2 s ramp-in,
+                ``hold_s`` 2 releases the robot as the policy starts. None: free from the start.
         """
+        if hold_s is not None and (harness or hold_s < 0):
+            raise InvalidInput("hold_s", "needs a free-standing robot (no harness) and a value >= 0")
+        self.hold_ns = None if hold_s is None else round(hold_s * 1e9)
         self.task = task
         self.model = build_model(task, physics_hz, harness)
         self.data = mujoco.MjData(self.model)
@@ -188,12 +196,23 @@ class SimRobot:
             self.data.qpos[self._qadr] = g1().default_pos
         mujoco.mj_forward(self.model, self.data)
         self._cmd, self.estopped, self.hand_state = None, False, np.zeros(2)
+        self._hold_pose = self.data.qpos[:7].copy()
+        self._first_cmd_ns: int | None = None
 
     def apply(self, cmd: CommandMsg, rx_ns: int) -> None:
         """Take ``cmd`` (received at monotonic ``rx_ns``) as the latest command."""
         if cmd.flags & CMD_FLAG_DAMPING:
             self.estopped = False
         self._cmd = (cmd, rx_ns)
+        if self._first_cmd_ns is None:
+            self._first_cmd_ns = rx_ns
+
+    def held(self, now_ns: int | None = None) -> bool:
+        """Whether the gantry of ``hold_s`` still holds the pelvis at monotonic ``now_ns``."""
+        if self.hold_ns is None:
+            return False
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        return self._first_cmd_ns is None or now - self._first_cmd_ns < self.hold_ns
 
     def estop(self) -> None:
         """Enter damping until a damping command arrives."""
@@ -219,7 +238,11 @@ class SimRobot:
             tau = -self.damping_kd * dq
             self.damping = True
         d.ctrl[self._act] = np.clip(tau, -self._effort, self._effort)
+        held = self.held(now)
         mujoco.mj_step(self.model, d)
+        if held:  # the gantry: pelvis pinned at its start pose, at rest
+            d.qpos[:7], d.qvel[:6] = self._hold_pose, 0.0
+            mujoco.mj_forward(self.model, d)
 
     def state(self, seq: int) -> StateMsg:
         """The current state as a protocol message with sequence number ``seq``."""

@@ -81,3 +81,25 @@ def test_punch_target_pose_in_the_pelvis_frame() -> None:
     np.testing.assert_allclose(state.object_pose, [0.45, 0.0, 0.15, 1, 0, 0, 0], atol=1e-9)
     free = SimRobot("punch")  # on the floor: pelvis at 0.755 m
     np.testing.assert_allclose(free.state(1).object_pose[:3], [0.45, 0.0, 0.245], atol=1e-6)
+
+
+def test_hold_keeps_the_pelvis_until_hold_s_after_the_first_command_then_lets_go() -> None:
+    sim = SimRobot("none", hold_s=0.5)
+    start = sim.data.qpos[:3].copy()
+    for i in range(250):  # 0.5 s of damping, no command: held, not collapsing
+        sim.step(now_ns=i * 2_000_000)
+    np.testing.assert_allclose(sim.data.qpos[:3], start, atol=1e-9)
+    t0 = 10**9
+    for i in range(250):  # commanded for 0.5 s: still held
+        now = t0 + i * 2_000_000
+        sim.apply(_hold(), rx_ns=now)
+        sim.step(now_ns=now)
+    assert sim.held(t0 + 498_000_000) and not sim.held(t0 + 500_000_000)
+    np.testing.assert_allclose(sim.data.qpos[:3], start, atol=1e-9)
+    for i in range(250, 750):  # released: the pelvis moves under gravity and contact
+        now = t0 + i * 2_000_000
+        sim.apply(_hold(), rx_ns=now)
+        sim.step(now_ns=now)
+    assert np.abs(sim.data.qpos[:3] - start).max() > 1e-3
+    with pytest.raises(InvalidInput, match="hold_s"):
+        SimRobot("none", harness=True, hold_s=1.0)
