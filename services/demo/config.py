@@ -55,6 +55,10 @@ class DemoConfig:
     """Seconds the policy keeps running on the sim robot after its reference ends."""
     seed: int = 0
     """Seed of the batch, the training and the evaluation."""
+    gif_fps: float = 12.5
+    """Frame rate of the reference and sim robot GIFs (software GL renders ~2 frames/s here)."""
+    gif_size: tuple[int, int] = (320, 240)
+    """(width, height) of the reference GIF."""
     sources: list[dict[str, object]] = field(default_factory=demo_sources)
     """Retarget sources of the dataset."""
     dataset_options: dict[str, object] = field(default_factory=dict)
@@ -73,6 +77,8 @@ PRESETS: dict[str, DemoConfig] = {
         rl_num_envs=8,
         eval_envs=2,
         robot_extra_s=0.2,
+        gif_fps=5.0,
+        gif_size=(160, 120),
         sources=[{"format": "g1", "path": "demo/g1/whole_body_tracking/sub3_largebox_003_mj.npz"}],
     ),
 }

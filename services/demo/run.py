@@ -92,12 +92,13 @@ class DemoRun:
         endpoints: Endpoints,
         say: Callable[[str], None] = print,
         poll_s: float = 2.0,
+        say_every_s: float = 10.0,
     ) -> None:
         """Bind the run directory (created) and load what earlier attempts finished."""
         self.cfg, self.home, self.run_id, self.ep = cfg, home, run_id, endpoints
         self.dir = home / "runs" / f"demo-{run_id}"
         self.dir.mkdir(parents=True, exist_ok=True)
-        self.say_fn, self.poll_s = say, poll_s
+        self.say_fn, self.poll_s, self.say_every_s = say, poll_s, say_every_s
         self.state_path = self.dir / "demo.json"
         config = json.loads(json.dumps(asdict(cfg)))  # as it reads back from demo.json
         self.state: dict[str, Any] = {"run_id": run_id, "config": config, "stages": {}}
@@ -132,13 +133,15 @@ class DemoRun:
         line: Callable[[dict[str, Any]], str],
         final: Callable[[dict], bool],
     ) -> dict[str, Any]:
-        last = ""
+        last, last_status, said = "", None, 0.0
         while True:
             status = get()
             text = line(status)
-            if text != last:
+            # a line when the job's state changes, else at most one every `say_every_s`
+            changed = status.get("status") != last_status
+            if text != last and (changed or time.monotonic() - said >= self.say_every_s or final(status)):
                 self.say(text)
-                last = text
+                last, last_status, said = text, status.get("status"), time.monotonic()
             if final(status):
                 return status
             time.sleep(self.poll_s)
@@ -328,7 +331,14 @@ class DemoRun:
         gw_cmd = [*base, "gateway", "run", "--robot-id", robot_id, "--listen", f"tcp/127.0.0.1:{zport}"]
         gw_cmd += ["--host", "127.0.0.1", "--port", str(gport)]
         sim_cmd = [*base, "sim-robot", "--robot-id", robot_id, "--task", self.cfg.task]
-        sim_cmd += ["--connect", f"tcp/127.0.0.1:{zport}", "--video", str(gif), "--video-fps", "12.5"]
+        sim_cmd += [
+            "--connect",
+            f"tcp/127.0.0.1:{zport}",
+            "--video",
+            str(gif),
+            "--video-fps",
+            str(self.cfg.gif_fps),
+        ]
         sim_cmd += ["--hold-s", "2.0"]  # a gantry let go as the gateway's 2 s ramp-in ends
         logs = {name: (self.dir / f"{name}.log").open("wb") for name in ("sim_robot", "gateway")}
         out = subprocess.STDOUT
@@ -414,7 +424,7 @@ class DemoRun:
         from services.common.render import RenderUnavailable, render_trajectory_gif
 
         try:
-            render_trajectory_gif(traj, path, fps=12.5, size=(320, 240))
+            render_trajectory_gif(traj, path, fps=self.cfg.gif_fps, size=self.cfg.gif_size)
         except (RenderUnavailable, InvalidInput) as exc:
             self.say(f"no GIF of {path.name}: {exc}")
             return None
