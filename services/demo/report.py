@@ -22,6 +22,8 @@ def _num(value: object, digits: int = 3) -> str:
     if value is None:
         return "–"
     if isinstance(value, float):
+        if value.is_integer() and abs(value) < 1e15:  # a count that travelled as a float
+            return str(int(value))
         return f"{value:.{digits}f}"
     return _esc(value)
 
