@@ -95,13 +95,14 @@ def _png_size_and_colours(path: Path) -> tuple[int, int, int]:
 
 
 def test_page_is_served_with_its_config_and_three_js(server_url: str) -> None:
-    page = httpx.get(server_url + "/")
+    http = httpx.Client(timeout=60.0)  # the suite shares 2 cores with servers and workers
+    page = http.get(server_url + "/")
     assert page.status_code == 200 and "dreamctl prior" in page.text
     assert '"right_wrist"' in page.text and "__DREAMCTL_CONFIG__" not in page.text
-    assert httpx.get(server_url + "/static/web/app.js").status_code == 200
-    three = httpx.get(server_url + "/static/three/build/three.module.js")
+    assert http.get(server_url + "/static/web/app.js").status_code == 200
+    three = http.get(server_url + "/static/three/build/three.module.js")
     assert three.status_code == 200 and "three.core.js" in three.text
-    assert httpx.get(server_url + "/static/web/../../app.py").status_code == 404
+    assert http.get(server_url + "/static/web/../../app.py").status_code == 404
 
 
 @pytest.mark.slow
