@@ -17,17 +17,16 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import redis
 
 from protos.api_prior import MAX_LOSS_POINTS, PriorTrainRequest, PriorTrainStatus
 from protos.errors import InvalidInput
 from protos.jobs import ACTIVE_STATUSES, JobStatus
-from services.common.artifacts import ArtifactKind, ArtifactStore, atomic_write_bytes, atomic_write_json
+from services.common.artifacts import ArtifactKind, ArtifactStore, atomic_write_json
+from services.common.progress import ProgressLog, subsample
 from services.common.queue import JobQueue
 from services.prior.config import TRAIN_QUEUE_KIND, PriorSettings
 
@@ -42,48 +41,6 @@ _ACTIVE_SCAN = 1000
 
 class TrainingConflict(InvalidInput):
     """The request clashes with an existing job or checkpoint (HTTP 409, naming the field)."""
-
-
-def subsample(points: Sequence[tuple[int, float]], limit: int) -> list[tuple[int, float]]:
-    """At most ``limit`` of ``points``, evenly spaced, the first and the last always kept."""
-    if len(points) <= limit:
-        return list(points)
-    keep = np.unique(np.linspace(0, len(points) - 1, limit).round().astype(int))
-    return [points[i] for i in keep]
-
-
-class ProgressLog:
-    """A training's ``progress.jsonl``: appended by the worker, read by the API."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        """The file."""
-
-    def read(self) -> list[dict[str, Any]]:
-        """Every complete line, in order (a line torn by a killed worker is skipped)."""
-        if not self.path.is_file():
-            return []
-        entries = []
-        for line in self.path.read_text().splitlines():
-            try:
-                entry = json.loads(line)
-            except ValueError:
-                continue
-            if isinstance(entry, dict) and "step" in entry and "loss" in entry:
-                entries.append(entry)
-        return entries
-
-    def append(self, entry: dict[str, Any]) -> None:
-        """Add one line."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        with self.path.open("a") as f:
-            f.write(json.dumps(entry) + "\n")
-
-    def keep_until(self, step: int) -> list[dict[str, Any]]:
-        """Drop the lines past ``step`` (the checkpoint a resumed job starts from); returns the rest."""
-        kept = [e for e in self.read() if int(e["step"]) <= step]
-        atomic_write_bytes(self.path, "".join(json.dumps(e) + "\n" for e in kept).encode())
-        return kept
 
 
 class TrainingsService:
@@ -114,7 +71,7 @@ class TrainingsService:
 
     def progress(self, job_id: str) -> ProgressLog:
         """The job's progress log."""
-        return ProgressLog(self.run_dir(job_id) / "progress.jsonl")
+        return ProgressLog(self.run_dir(job_id) / "progress.jsonl", ("step", "loss"))
 
     def submit(self, request: PriorTrainRequest) -> tuple[str, bool]:
         """Queue a training; ``(job id, created)``, ``created`` False when the same job exists.

@@ -2,14 +2,22 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from pydantic import Field
 
+from services.common.progress import ProgressLog
 from services.common.settings import CommonSettings
 
-__all__ = ["QUEUE_KIND", "TrainerSettings"]
+__all__ = ["QUEUE_KIND", "TrainerSettings", "progress_log"]
 
 QUEUE_KIND = "train"
 """The job stream of training jobs (DESIGN.md: one stream per job kind)."""
+
+
+def progress_log(run_dir: Path) -> ProgressLog:
+    """A run's ``progress.jsonl``: one :class:`~services.trainer.train.Progress` per iteration."""
+    return ProgressLog(run_dir / "progress.jsonl", ("iteration",))
 
 
 class TrainerSettings(CommonSettings):

@@ -13,16 +13,16 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import redis
 
 from protos.api_trainer import CurvePoint, TrainCurve, TrainJobRequest, TrainJobStatus
 from protos.errors import InvalidInput
 from protos.jobs import JobState, JobStatus
 from services.common.artifacts import ArtifactKind, ArtifactStore
+from services.common.progress import ProgressLog, subsample
 from services.common.queue import JobQueue
 from services.common.settings import resolve_data_path
-from services.trainer.config import QUEUE_KIND, TrainerSettings
+from services.trainer.config import QUEUE_KIND, TrainerSettings, progress_log
 
 __all__ = ["EVAL_FILE", "VIDEO_FILE", "TrainJobs"]
 
@@ -77,7 +77,7 @@ class TrainJobs:
         state = self.queue.get(job_id)
         if state is None:
             raise KeyError(job_id)
-        last = _last_progress(self.run_dir(job_id) / "progress.jsonl")
+        last = self.progress(job_id).last()
         done = state.status == JobStatus.SUCCEEDED and (self.policy_dir(job_id) / "policy.pt.json").is_file()
         evaluation = _read_json(self.run_dir(job_id) / EVAL_FILE) if done else None
         return TrainJobStatus(
@@ -98,6 +98,10 @@ class TrainJobs:
             video_url=f"/v1/jobs/{job_id}/video" if done and self.video_path(job_id).is_file() else None,
         )
 
+    def progress(self, job_id: str) -> ProgressLog:
+        """The job's ``progress.jsonl`` (written by ``train.train``)."""
+        return progress_log(self.run_dir(job_id))
+
     def video_path(self, job_id: str) -> Path:
         """Where the job's evaluation rollout GIF is written."""
         return self.run_dir(job_id) / VIDEO_FILE
@@ -110,12 +114,13 @@ class TrainJobs:
         """
         if self.queue.get(job_id) is None:
             raise KeyError(job_id)
-        rows = _progress_rows(self.run_dir(job_id) / "progress.jsonl")
+        rows = self.progress(job_id).read()
         total = len(rows)
-        if len(rows) > max_points:
-            keep = np.unique(np.linspace(0, len(rows) - 1, max_points).round().astype(int))
-            rows = [rows[i] for i in keep]
-        points = [CurvePoint.model_validate(r) for r in rows]
+        fields = CurvePoint.model_fields
+        points = [
+            CurvePoint.model_validate({k: v for k, v in r.items() if k in fields})
+            for r in subsample(rows, max_points)
+        ]
         return TrainCurve(id=job_id, iterations=total, points=points)
 
     def get(self, job_id: str) -> JobState | None:
@@ -157,28 +162,3 @@ def _read_json(path: Path) -> dict[str, Any] | None:
         return dict(json.loads(path.read_text()))
     except (OSError, ValueError):
         return None
-
-
-def _progress_rows(path: Path) -> list[dict[str, Any]]:
-    if not path.is_file():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except ValueError:
-            continue  # a line cut by a killed writer
-        rows.append({k: row.get(k) for k in CurvePoint.model_fields if k in row})
-    return rows
-
-
-def _last_progress(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        return {}
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
-    if not lines:
-        return {}
-    try:
-        return dict(json.loads(lines[-1]))
-    except ValueError:
-        return {}

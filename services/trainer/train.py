@@ -9,7 +9,6 @@ directory resumes from the newest checkpoint.
 
 from __future__ import annotations
 
-import json
 import logging
 import re
 import time
@@ -21,6 +20,7 @@ from typing import Any
 import torch
 
 from protos.errors import InvalidInput
+from services.trainer.config import progress_log
 from services.trainer.env import EnvConfig, G1TrackingEnv
 from services.trainer.references import ReferenceBank
 from services.trainer.tasks.base import TaskConfig
@@ -183,7 +183,8 @@ def train(
         saved = torch.load(ckpt, weights_only=True, map_location="cpu")
         runner.alg.load(saved, None, strict=True)
         runner.current_learning_iteration = int(saved["iter"]) + 1
-        resumed_steps = _truncate_progress(run_dir / "progress.jsonl", runner.current_learning_iteration)
+        kept = progress_log(run_dir).keep_until(runner.current_learning_iteration - 1)
+        resumed_steps = int(kept[-1]["env_steps"]) if kept else 0
         logger.info("resumed %s at iteration %d", ckpt, runner.current_learning_iteration)
     per_iteration = runner_cfg.num_steps_per_env * num_envs
     state = {"steps": resumed_steps, "t": time.perf_counter(), "reward": 0.0, "n": 0}
@@ -211,8 +212,7 @@ def train(
         )
         state.update(t=now, reward=0.0, n=0)
         env.stats = {"episodes": 0, "eligible": 0, "successes": 0, "error_sum": 0.0, "errors": 0}
-        with (run_dir / "progress.jsonl").open("a") as f:
-            f.write(json.dumps(asdict(progress)) + "\n")
+        progress_log(run_dir).append(asdict(progress))
         if runner.logger.writer is not None and progress.success_ratio is not None:
             runner.logger.writer.add_scalar(
                 "Task/success_vs_env_steps", progress.success_ratio, progress.env_steps
@@ -233,13 +233,3 @@ def train(
     finally:
         env.close()
     return runner
-
-
-def _truncate_progress(path: Path, next_iteration: int) -> int:
-    """Drop progress lines of iterations after the checkpoint (a killed attempt's); returns env steps."""
-    if not path.is_file():
-        return 0
-    kept = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
-    kept = [p for p in kept if int(p["iteration"]) < next_iteration]
-    path.write_text("".join(json.dumps(p) + "\n" for p in kept))
-    return int(kept[-1]["env_steps"]) if kept else 0
