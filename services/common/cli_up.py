@@ -38,13 +38,18 @@ from types import FrameType
 
 from protos.errors import InvalidInput
 
-__all__ = ["plan", "register"]
+__all__ = ["PORTS", "plan", "ports_from", "register"]
 
 PORTS = {"retarget-api": 8101, "prior-api": 8102, "trainer-api": 8104, "gateway": 8040}
 """Default HTTP ports (``--base-port`` shifts them all)."""
 
 ZENOH_PORT = 7448
 """Default loopback Zenoh port between gateway and sim robot."""
+
+
+def ports_from(base: int) -> dict[str, int]:
+    """The services' ports under ``--base-port base``: consecutive, in :data:`PORTS` order."""
+    return {k: base + i for i, k in enumerate(PORTS)}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -97,9 +102,7 @@ def plan(args: argparse.Namespace, home: Path) -> tuple[list, list[tuple[str, st
 
     _counts(args)
     parser = build_parser()
-    ports = dict(PORTS)
-    if args.base_port is not None:
-        ports = {k: args.base_port + i for i, k in enumerate(PORTS)}
+    ports = dict(PORTS) if args.base_port is None else ports_from(args.base_port)
     host = args.host
     url_host = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     specs: list[ServiceSpec] = []

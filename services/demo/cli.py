@@ -18,10 +18,8 @@ from protos.errors import InvalidInput
 
 __all__ = ["register"]
 
-_PORTS = {"retarget": 8101, "prior": 8102, "trainer": 8104}
-"""Default ports of ``dreamctl up`` (``services.common.cli_up.PORTS``)."""
-_UP_ORDER = ("retarget", "prior", "trainer")
-"""Order of the APIs in ``dreamctl up --base-port`` (retarget, prior, trainer, gateway)."""
+_APIS = ("retarget", "prior", "trainer")
+"""The APIs the demo talks to (``dreamctl up`` names them ``<name>-api``)."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -52,11 +50,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _urls(args: argparse.Namespace) -> dict[str, str]:
-    ports = dict(_PORTS)
-    if args.base_port is not None:
-        ports = {k: args.base_port + i for i, k in enumerate(_UP_ORDER)}
+    from services.common.cli_up import PORTS, ports_from
+
+    ports = PORTS if args.base_port is None else ports_from(args.base_port)
     given = {"retarget": args.retarget_url, "prior": args.prior_url, "trainer": args.trainer_url}
-    return {k: (given[k] or f"http://127.0.0.1:{ports[k]}").rstrip("/") for k in _UP_ORDER}
+    return {k: (given[k] or f"http://127.0.0.1:{ports[f'{k}-api']}").rstrip("/") for k in _APIS}
 
 
 def _healthy(urls: dict[str, str]) -> list[str]:
