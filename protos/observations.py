@@ -27,6 +27,8 @@ __all__ = [
     "base_ang_vel",
     "base_quat",
     "build_observation",
+    "clock",
+    "episode_phase",
     "hand_state",
     "joint_pos_rel",
     "joint_vel_rel",
@@ -54,6 +56,8 @@ class ObsSources:
         last_action: (..., action_dim) previous raw policy output.
         default_joint_pos: (29,) the policy's default pose, rad.
         reference: The reference window being tracked, or None (no reference terms then).
+        phase: (...,) the episode clock as a phase t / T in [0, 1] (:func:`episode_phase`), or
+            None for a policy without a ``clock`` term.
     """
 
     imu_quat: np.ndarray
@@ -65,6 +69,20 @@ class ObsSources:
     last_action: np.ndarray
     default_joint_pos: np.ndarray
     reference: ReferenceWindow | None = None
+    phase: np.ndarray | None = None
+
+
+def episode_phase(t_s: np.ndarray | float, episode_s: float) -> np.ndarray:
+    """The clock phase ``clip(t / T, 0, 1)`` of an episode at time ``t_s`` (s) of length ``T`` (s).
+
+    The phase rests at 1 after the skill's end: the hold that follows the clip sees a constant clock.
+
+    Raises:
+        ValueError: ``episode_s`` is not positive.
+    """
+    if not episode_s > 0.0:
+        raise ValueError(f"episode_s must be > 0, got {episode_s}")
+    return np.clip(np.asarray(t_s, dtype=np.float64) / episode_s, 0.0, 1.0)
 
 
 def projected_gravity_of(quat: np.ndarray) -> np.ndarray:
@@ -122,6 +140,14 @@ def object_pose_b(s: ObsSources) -> np.ndarray:
     return np.concatenate([pose[..., :3], _positive_w(pose[..., 3:])], axis=-1)
 
 
+def clock(s: ObsSources) -> np.ndarray:
+    """(..., 3) the episode clock: phase p = t/T, sin 2πp, cos 2πp (DreamControl's time encoding)."""
+    if s.phase is None:
+        raise ValueError("observation term clock needs the episode phase and none is given")
+    p = np.asarray(s.phase, dtype=np.float64)
+    return np.stack([p, np.sin(2.0 * np.pi * p), np.cos(2.0 * np.pi * p)], axis=-1)
+
+
 def _reference(s: ObsSources, name: str) -> ReferenceWindow:
     if s.reference is None:
         raise ValueError(f"observation term {name} needs a reference motion and none is loaded")
@@ -156,6 +182,7 @@ TERMS: dict[str, Callable[[ObsSources], np.ndarray]] = {
     "last_action": last_action,
     "hand_state": hand_state,
     "object_pose_b": object_pose_b,
+    "clock": clock,
     "ref_joint_pos": ref_joint_pos,
     "ref_root": ref_root,
     "ref_hand_state": ref_hand_state,

@@ -41,11 +41,13 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from protos.embodiment import DOF27_JOINT_INDICES, JOINT_NAMES, NUM_JOINTS, G1Embodiment
 from protos.errors import InvalidInput
 from protos.reference_motion import REFERENCE_OFFSETS_S, REFERENCE_ROOT_DIM
+from protos.task_command import TaskCommandSpec
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
 
 __all__ = [
+    "AUTONOMOUS_OBSERVATION",
     "CONTROL_HZ",
     "DEFAULT_OBSERVATION",
     "HAND_COMMAND_NAMES",
@@ -91,6 +93,7 @@ OBSERVATION_TERMS: dict[str, int] = {
     "last_action": len(DOF27_JOINT_INDICES) + len(HAND_COMMAND_NAMES),
     "hand_state": len(HAND_COMMAND_NAMES),
     "object_pose_b": 7,
+    "clock": 3,
     "ref_joint_pos": len(REFERENCE_OFFSETS_S) * NUM_JOINTS,
     "ref_root": len(REFERENCE_OFFSETS_S) * REFERENCE_ROOT_DIM,
     "ref_hand_state": len(REFERENCE_OFFSETS_S) * len(HAND_COMMAND_NAMES),
@@ -99,7 +102,9 @@ OBSERVATION_TERMS: dict[str, int] = {
 ``projected_gravity``: unit gravity in the IMU frame; ``base_quat``: IMU quaternion w x y z;
 ``joint_pos_rel``: q − default_joint_pos (29); ``joint_vel_rel``: dq (29); ``last_action``: the
 previous raw policy output (27 + 2); ``hand_state``: measured hand closure (2);
-``object_pose_b``: task object xyz + quat w x y z in the pelvis frame (7). The ``ref_*`` terms
+``object_pose_b``: task object xyz + quat w x y z in the pelvis frame (7); ``clock``: the
+episode clock phase p = t/T (T = :attr:`TaskCommandSpec.episode_s`, p held at 1 after it), sin 2πp,
+cos 2πp (3). The ``ref_*`` terms
 read the reference motion the policy tracks at t, t+0.1 s, t+0.2 s (``protos.reference_motion``):
 ``ref_joint_pos`` (3 × 29, relative to the default pose), ``ref_root`` (3 × 10: height, gravity
 in the root frame, root-frame linear and angular velocity), ``ref_hand_state`` (3 × 2). A policy
@@ -142,6 +147,10 @@ DEFAULT_OBSERVATION: tuple[ObsTerm, ...] = (
     ObsTerm(name="object_pose_b", size=7),
 )
 """The proprioceptive layout of the default metadata (scales as in legged_gym's G1 config)."""
+
+AUTONOMOUS_OBSERVATION: tuple[ObsTerm, ...] = (*DEFAULT_OBSERVATION, ObsTerm(name="clock", size=3))
+"""The paper's policy input (§III-C, DESIGN.md "RL"): what a real G1 measures, the task object or
+goal pose in the pelvis frame and the episode clock; no reference motion."""
 
 
 def _finite_list(name: str, values: list[float]) -> list[float]:
@@ -186,6 +195,9 @@ class PolicyMetadata(BaseModel):
     action_offset: ActionOffset = "default_pose"
     """What the joint actions are offsets from: the default pose, or the reference motion's next
     frame (a residual tracking policy: zero action replays the reference through the PD loop)."""
+    task_command: TaskCommandSpec | None = None
+    """The task interface of an autonomous policy (clock length, target range): the gateway runs
+    it from a task command validated against this. None: no task command (e.g. reference tracking)."""
     meta: dict[str, Any] = Field(default_factory=dict)
     """Free-form provenance (trainer job id, iteration, git revision...)."""
 
@@ -223,7 +235,15 @@ class PolicyMetadata(BaseModel):
             raise ValueError("observation term names must be unique")
         if self.action_offset == "reference" and not any(n.startswith("ref_") for n in names):
             raise ValueError("action_offset 'reference' needs a reference motion (no ref_ observation term)")
+        if "clock" in names and self.task_command is None:
+            raise ValueError("a clock observation needs task_command.episode_s")
         return self
+
+    @property
+    def autonomous(self) -> bool:
+        """True when the policy needs no reference motion at run time (the paper's formulation)."""
+        refs = any(t.name in REFERENCE_TERMS for t in self.observation)
+        return self.action_offset == "default_pose" and not refs
 
     @property
     def obs_dim(self) -> int:

@@ -3,7 +3,9 @@
 Keys (DESIGN.md "Zenoh"; ``{id}`` checked by :func:`check_robot_id`), all real-time priority:
 ``dreamctl/robot/{id}/state`` (StateMsg, robot → gateway, express, block), ``.../cmd``
 (CommandMsg, gateway → robot, express, drop if congested), ``.../estop`` (EStopMsg, anyone,
-reliable, block) and ``.../status`` (JSON :class:`GatewayStatus`, gateway → anyone, ~2 Hz).
+reliable, block), ``.../status`` (JSON :class:`GatewayStatus`, gateway → anyone, ~2 Hz) and
+``.../task`` (JSON :class:`protos.task_command.TaskCommand`, gateway → robot side, reliable: the
+accepted task command of an autonomous policy, for whoever places the task's object).
 
 Every binary message is little-endian, packed, fixed size, and starts with the same 24-byte
 header; fields follow Unitree's ``LowState_`` / ``LowCmd_`` (per motor ``q, dq, tau_est`` and
@@ -182,6 +184,11 @@ class RobotKeys:
     def status(self) -> str:
         """``dreamctl/robot/{id}/status``."""
         return f"{KEY_PREFIX}/{self.robot_id}/status"
+
+    @property
+    def task(self) -> str:
+        """``dreamctl/robot/{id}/task``."""
+        return f"{KEY_PREFIX}/{self.robot_id}/task"
 
 
 def _zeros() -> np.ndarray:

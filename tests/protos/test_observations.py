@@ -40,6 +40,7 @@ def _sources(n: int, rng: np.random.Generator) -> obs.ObsSources:
         last_action=rng.normal(size=(n, 29)),
         default_joint_pos=g1().default_pos,
         reference=motion.window(rng.integers(0, motion.num_frames, n)),
+        phase=rng.uniform(size=n),
     )
 
 
@@ -63,6 +64,7 @@ def test_every_term_has_its_declared_size_and_batches() -> None:
             reference=type(s.reference)(
                 *(getattr(s.reference, f)[i] for f in ("joint_pos", "root", "hand_state"))
             ),
+            phase=None if s.phase is None else s.phase[i],
         )
         np.testing.assert_allclose(obs.build_observation(layout, one), batch[i], rtol=1e-6)
 
@@ -88,3 +90,15 @@ def test_unknown_term_and_missing_reference() -> None:
     for name in REFERENCE_TERMS:
         with pytest.raises(ValueError, match="reference"):
             obs.build_observation([ObsTerm(name=name, size=OBSERVATION_TERMS[name])], no_ref)
+
+
+def test_clock_is_the_episode_phase_and_rests_after_the_skill() -> None:
+    s = _sources(3, np.random.default_rng(2))
+    phase = obs.episode_phase(np.array([0.0, 1.0, 9.0]), 4.0)
+    np.testing.assert_allclose(phase, [0.0, 0.25, 1.0])  # held at 1 after T
+    clock = obs.clock(obs.ObsSources(**{**s.__dict__, "phase": phase}))
+    np.testing.assert_allclose(clock, [[0, 0, 1], [0.25, 1, 0], [1, 0, 1]], atol=1e-12)
+    with pytest.raises(ValueError, match="phase"):
+        obs.clock(obs.ObsSources(**{**s.__dict__, "phase": None}))
+    with pytest.raises(ValueError, match="episode_s"):
+        obs.episode_phase(1.0, 0.0)
