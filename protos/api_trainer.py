@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -33,8 +33,13 @@ class TrainJobRequest(BaseModel):
     """Random seed."""
     job_id: str | None = Field(default=None, pattern=_ID)
     """Idempotency key: the same id again returns the existing job."""
+    mode: Literal["autonomous", "tracking"] = "autonomous"
+    """``autonomous``: the paper's policy (proprioception + task goal + clock in, no reference;
+    run from a task command); ``tracking``: the reference-conditioned residual variant (not the
+    paper's; the gateway replays its reference)."""
     goal_focus: float | None = Field(default=None, ge=0.0, le=1.0)
-    """Fraction of episodes started shortly before the clip's t_g (default: the env's, 0.5)."""
+    """Fraction of episodes started shortly before the clip's t_g (default: the env's, 0: starts
+    are failure-adaptive over the whole clip)."""
     goal_lead_s: tuple[float, float] | None = None
     """(lo, hi) lead of those starts before t_g, s (default: the env's, 0.7–2.5)."""
     eval_envs: int = Field(default=0, ge=0, le=1000)

@@ -9,6 +9,7 @@ import argparse
 import json
 import logging
 from pathlib import Path
+from typing import Any
 
 from protos.errors import InvalidInput
 from services.common.cli_groups import add_serve_arguments, run_app, subgroup
@@ -44,6 +45,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--save-interval", type=int, default=50, help="checkpoint every N iterations (default 50)"
     )
     tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument(
+        "--mode",
+        choices=("autonomous", "tracking"),
+        default="autonomous",
+        help="autonomous: the paper's policy, no reference input (default); tracking: the "
+        "reference-conditioned residual variant (not the paper's)",
+    )
     tr.add_argument(
         "--goal-focus",
         type=float,
@@ -104,8 +112,8 @@ def _bank(path: Path):  # type: ignore[no-untyped-def]
     return ReferenceBank.from_trajectories(load_trajectories(path), CONTROL_HZ)
 
 
-def _goal_sampling(args: argparse.Namespace) -> dict[str, object]:
-    out: dict[str, object] = {}
+def _goal_sampling(args: argparse.Namespace) -> dict[str, Any]:
+    out: dict[str, Any] = {}
     if args.goal_focus is not None:
         out["goal_focus"] = args.goal_focus
     if args.goal_lead_s is not None:
@@ -127,7 +135,7 @@ def _train(args: argparse.Namespace) -> int:
     from services.trainer.train import Progress, RunnerConfig, train
 
     torch.set_num_threads(1)
-    env_cfg = EnvConfig(threads=_positive("threads", args.threads), **_goal_sampling(args))
+    env_cfg = EnvConfig(threads=_positive("threads", args.threads), mode=args.mode, **_goal_sampling(args))
     runner_cfg = RunnerConfig(
         num_steps_per_env=_positive("steps_per_env", args.steps_per_env),
         save_interval=_positive("save_interval", args.save_interval),
@@ -143,7 +151,13 @@ def _train(args: argparse.Namespace) -> int:
     runner = train(task, bank, args.out, iterations, num_envs, env_cfg, runner_cfg, on_progress=report)
     meta = {"iterations": iterations, "num_envs": num_envs, "references": str(args.references)}
     paths = export_policy(
-        runner.alg.get_policy(), task.name, env_cfg, runner.env.export_reference(), args.out / "policy", meta
+        runner.alg.get_policy(),
+        task,
+        env_cfg,
+        bank,
+        args.out / "policy",
+        meta,
+        reference=runner.env.export_reference(),
     )
     print(json.dumps({"run": str(args.out), "policy": {k: str(v) for k, v in paths.items()}}))
     return 0

@@ -1,4 +1,4 @@
-"""Vectorised MuJoCo G1 tracking environment implementing rsl-rl's ``VecEnv``.
+"""Vectorised MuJoCo G1 skill environment implementing rsl-rl's ``VecEnv``.
 
 One policy step (50 Hz) = ``decimation`` physics steps of every environment in one call of
 ``mujoco.rollout`` (C++ thread pool, GIL released; one ``MjModel`` copy per env for domain
@@ -7,16 +7,30 @@ MuJoCo full-physics states; actions, mocap poses and weld activations enter as r
 inputs. Python touches single environments only on reset, domain randomisation and hand
 attachment events.
 
-Observation groups: ``policy`` = the metadata layout of :func:`policy_observation_terms`
-(proprioception + reference at t, t+0.1, t+0.2 s + object pose in the root frame), built by the
-same functions the gateway uses (``protos.observations``), with noise; ``critic`` = the noiseless
-policy terms plus privileged root velocity and tracking errors.
+The paper's formulation (§II, §III-C; ``mode="autonomous"``, the default): the reference shapes
+the reward and gives start states, never the input. ``policy`` observations are the task config's
+layout (:data:`protos.policy.AUTONOMOUS_OBSERVATION`: IMU gyro and gravity, joint positions and
+velocities, last action, hand closure, the task object's pose in the pelvis frame, the episode
+clock), built by the functions the gateway uses (``protos.observations``), with noise; actions are
+joint targets around the default pose. ``critic`` = the noiseless policy terms plus the task's
+privileged terms (``TaskConfig.critic``: base velocity, reference errors, time to t_g).
+
+``mode="tracking"`` is the earlier reference-conditioned variant (reference terms at t, t+0.1,
+t+0.2 s in the observation, actions residual on the reference): a named option kept for
+comparison, not the paper's; its policies need the reference replayed at run time.
+
+An episode starts at a frame drawn over the whole clip (failure-adaptive bins, a failure charged
+to the bin where it happened), runs through the clip's end and then ``TaskConfig.hold_s`` more with
+the reference held at its last frame. The episode clock's phase is ``frame / (clip frames − 1)``,
+resting at 1 during the hold. Rewards are the task's reward terms summed and multiplied by the
+policy step (per-second weights, as mjlab), not clamped.
 """
 
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Literal
 
 import mujoco
 import numpy as np
@@ -31,22 +45,34 @@ from protos.observations import ObsSources, build_observation
 from protos.policy import CONTROL_HZ, DEFAULT_OBSERVATION, OBSERVATION_TERMS, ActionOffset, ObsTerm
 from protos.reference_motion import ReferenceMotion, ReferenceWindow, offsets_in_frames
 from protos.rotations import quat_mul_np, quat_to_mat_np
-from services.trainer.mdp import rewards as rw
-from services.trainer.mdp import terminations as tm
 from services.trainer.mdp.view import StepView
 from services.trainer.references import AdaptivePhaseSampler, ReferenceBank
-from services.trainer.scene import KEY_BODIES, build_scene_model
+from services.trainer.scene import build_scene_model
 from services.trainer.tasks.base import TaskConfig
 
-__all__ = ["EnvConfig", "G1TrackingEnv", "policy_observation_terms"]
+__all__ = ["EnvConfig", "G1TrackingEnv", "PolicyMode", "policy_observation_terms"]
 
 _S = mujoco.mjtState
 STATE_SPEC = int(_S.mjSTATE_FULLPHYSICS)
 CONTROL_SPEC = int(_S.mjSTATE_CTRL | _S.mjSTATE_EQ_ACTIVE | _S.mjSTATE_MOCAP_POS | _S.mjSTATE_MOCAP_QUAT)
 
 
-def policy_observation_terms() -> list[ObsTerm]:
-    """The policy observation layout: the gateway's proprioceptive default plus the reference."""
+PolicyMode = Literal["autonomous", "tracking"]
+"""``autonomous``: the paper's policy (no reference input, default-pose actions); ``tracking``: the
+reference-conditioned, residual variant (not the paper's; needs the reference at run time)."""
+
+
+def policy_observation_terms(
+    task: TaskConfig | None = None, mode: PolicyMode = "autonomous"
+) -> list[ObsTerm]:
+    """The policy observation layout of ``mode``.
+
+    Args:
+        task: The task (its ``observations`` are the autonomous layout); None = the default task's.
+        mode: ``autonomous`` (the task's layout) or ``tracking`` (proprioception + reference terms).
+    """
+    if mode == "autonomous":
+        return list((task or TaskConfig()).observations)
     return [
         *DEFAULT_OBSERVATION,
         ObsTerm(name="ref_joint_pos", size=OBSERVATION_TERMS["ref_joint_pos"]),
@@ -66,10 +92,8 @@ class EnvConfig:
     action_scale: float | None = None
     """rad per unit action for every joint; None = mjlab's G1 rule ``0.25 · τ_max / kp`` per joint
     (weak, stiff joints move less per unit: wrists ~0.07 rad, knees 0.35, ankles 0.44)."""
-    action_offset: ActionOffset = "reference"
-    """Joint actions are offsets from the reference's next frame (residual tracking: a zero action
-    replays the reference through the PD loop, so PPO learns the balance corrections only), or
-    from the default pose (``default_pose``: mjlab / BeyondMimic)."""
+    mode: PolicyMode = "autonomous"
+    """The paper's autonomous policy, or the reference-conditioned ``tracking`` variant."""
     action_clip: float = 100.0
     """Raw actions are clipped to ±this (rsl-rl's Gaussian is unbounded; a numerical guard only:
     the joint targets are clipped to the joint range, as the gateway does). With the per-joint
@@ -86,11 +110,12 @@ class EnvConfig:
     randomize: bool = True
     """Domain randomisation on (off for deterministic tests and evaluation without DR)."""
     adaptive_sampling: bool = True
-    """Failure-adaptive start phases (else every episode starts at frame 0 of a random clip)."""
-    goal_focus: float = 0.5
+    """Failure-adaptive start phases over the whole clip (else every episode starts at frame 0 of
+    a random clip: the evaluation)."""
+    goal_focus: float = 0.0
     """With adaptive sampling, this fraction of episodes starts ``goal_lead_s`` before the clip's
-    t_g instead (tasks with an interaction time only): success can only be scored in an episode
-    that reaches t_g, and a policy still learning to balance rarely survives seconds of lead-in."""
+    t_g instead (tasks with an interaction time only); 0 by default: adaptive starts over the whole
+    clip already reach t_g, and the clock must be learnt from every phase."""
     goal_lead_s: tuple[float, float] = (0.7, 2.5)
     """Range of the lead before t_g of a goal-focused start, s (uniform)."""
 
@@ -113,6 +138,11 @@ class EnvConfig:
             return np.full(len(idx), float(self.action_scale))
         robot = g1()
         return 0.25 * robot.effort_limit[idx] / robot.kp[idx]
+
+    @property
+    def action_offset(self) -> ActionOffset:
+        """What joint actions are offsets from: the default pose (autonomous) or the reference."""
+        return "default_pose" if self.mode == "autonomous" else "reference"
 
     @property
     def decimation(self) -> int:
@@ -168,7 +198,7 @@ class G1TrackingEnv(VecEnv):
         f = self.env_cfg.soft_limit_factor
         self._limits = (torch.tensor(mid - f * half), torch.tensor(mid + f * half))
         self._effort = torch.tensor(robot.effort_limit)
-        self.obs_terms = policy_observation_terms()
+        self.obs_terms = policy_observation_terms(task, self.env_cfg.mode)
         self._noise_slices: list[tuple[slice, float]] = []
         start = 0
         for term in self.obs_terms:
@@ -178,15 +208,14 @@ class G1TrackingEnv(VecEnv):
             start += term.size
         self._obs_dim = start
         self.hz = self.env_cfg.control_hz
+        self.dt = 1.0 / self.hz
         self.offsets = offsets_in_frames(self.hz)
-        self.max_episode_length = round(task.episode_s * self.hz)
+        self.hold_frames = round(task.hold_s * self.hz)
+        self.max_episode_length = int(bank.clip_len.max()) + self.hold_frames
         self.sampler = AdaptivePhaseSampler(bank, seed=seed)
-        unknown = [b for b in task.termination_end_effectors if b not in KEY_BODIES]
-        if unknown:
-            raise InvalidInput(
-                "termination_end_effectors", f"not key bodies: {unknown} (known: {KEY_BODIES})"
-            )
-        self._end_effectors = tuple(KEY_BODIES.index(b) for b in task.termination_end_effectors)
+        self.reward_terms = task.reward_terms()
+        self._eq_active0 = base.eq_active0.astype(np.float64)
+        """Equalities active at reset (a locked joint's; hand welds start off)."""
         self._clip_goal = np.array(
             [
                 task.episode(
@@ -223,21 +252,31 @@ class G1TrackingEnv(VecEnv):
         self.object_rest = np.zeros((n, 3))
         self.push_timer = np.zeros(n)
         self.success = np.zeros(n, dtype=bool)
+        self.success_strict = np.zeros(n, dtype=bool)
         self.min_error = np.full(n, np.inf)
         self.episodes_done = np.zeros(n, dtype=np.int64)
         """Finished episodes per env."""
-        self.first_outcome = np.full((n, 3), np.nan)
-        """Per env, its first episode's (success, control error m, terminated early) (evaluation)."""
-        self.stats: dict[str, float] = {
-            "episodes": 0,
-            "eligible": 0,
-            "successes": 0,
-            "error_sum": 0.0,
-            "errors": 0,
-        }
+        self.first_outcome = np.full((n, 4), np.nan)
+        """Per env, its first episode's (success, control error m, terminated early, strict
+        success) (evaluation)."""
+        self.stats: dict[str, float] = self.empty_stats()
         """Running counts over finished episodes (the trainer reads and clears them per iteration)."""
         self._reset(np.arange(n))
         self._obs = self._observe()
+
+    @staticmethod
+    def empty_stats() -> dict[str, float]:
+        """Zeroed running counts (:attr:`stats`)."""
+        return {
+            "episodes": 0,
+            "eligible": 0,
+            "successes": 0,
+            "strict": 0,
+            "error_sum": 0.0,
+            "errors": 0,
+            "terminated": 0,
+            "length_s": 0.0,
+        }
 
     # ------------------------------------------------------------------ VecEnv
 
@@ -251,7 +290,7 @@ class G1TrackingEnv(VecEnv):
         a = np.clip(actions.detach().cpu().numpy().astype(np.float64), -cfg.action_clip, cfg.action_clip)
         self.prev_action, self.action = self.action, a
         target = np.tile(self.default_pos, (self.num_envs, 1))
-        if cfg.action_offset == "reference":
+        if cfg.mode == "tracking":
             target[:, self.action_idx] = self.bank.joint_pos[self._ref_index(1)][:, self.action_idx]
         target[:, self.action_idx] += self._action_scales * a[:, : len(self.action_idx)]
         np.clip(target, self.robot.pos_lower, self.robot.pos_upper, out=target)
@@ -277,14 +316,16 @@ class G1TrackingEnv(VecEnv):
         self.frame += 1
         self.episode_length_buf += 1
         view = self.view()
-        reward, terms = self._reward(view)
         terminated = self._terminated(view)
-        clip_end = self.frame >= self.bank.clip_len[self.clip] - 1
-        time_out = clip_end | (self.episode_length_buf.numpy() >= self.max_episode_length)
+        view = replace(view, terminated=torch.from_numpy(terminated))
+        reward, terms = self._reward(view)
+        end = self.bank.clip_len[self.clip] - 1 + self.hold_frames
+        time_out = (self.frame >= end) & ~terminated
         self.success |= self.task.success(view).numpy()
+        self.success_strict |= self.task.success_strict(view).numpy()
         self.min_error = np.minimum(self.min_error, self.task.control_error(view).numpy())
         done = terminated | time_out
-        extras: dict = {"time_outs": torch.from_numpy(time_out & ~terminated), "log": {}}
+        extras: dict = {"time_outs": torch.from_numpy(time_out), "log": {}}
         for name, value in terms.items():
             extras["log"][f"/reward/{name}"] = value.mean()
         ids = np.flatnonzero(done)
@@ -364,7 +405,21 @@ class G1TrackingEnv(VecEnv):
             slide_pos=t(np.asarray(slide, dtype=np.float64).copy()),
             target_pos=t(self.target_pos.copy()),
             goal_frame=t(self.goal_frame.copy()),
+            phase=t(self.phase()),
+            terminated=torch.zeros(self.num_envs, dtype=torch.bool),
         )
+
+    def phase(self) -> np.ndarray:
+        """(N,) the episode clock's phase: frame / (clip frames − 1), resting at 1 in the hold."""
+        return np.clip(self.frame / np.maximum(1, self.bank.clip_len[self.clip] - 1), 0.0, 1.0)
+
+    def clip_duration_s(self) -> np.ndarray:
+        """(C,) T of every clip's clock, s."""
+        return (self.bank.clip_len - 1) / self.hz
+
+    def clip_goal_frame(self) -> np.ndarray:
+        """(C,) t_g of every clip, frames (0: the task has none)."""
+        return self._clip_goal.copy()
 
     def qpos(self, i: int) -> np.ndarray:
         """(nq,) env ``i``'s current generalised positions (for rendering)."""
@@ -393,39 +448,22 @@ class G1TrackingEnv(VecEnv):
     # ------------------------------------------------------------------ MDP
 
     def _reward(self, v: StepView) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        w = self.task.tracking
-        terms = {
-            "root_pos": (w.root_pos, rw.root_pos(v)),
-            "root_ori": (w.root_ori, rw.root_ori(v)),
-            "body_pos": (w.body_pos, rw.body_pos(v)),
-            "joint_pos": (w.joint_pos, rw.joint_pos(v)),
-            "root_lin_vel": (w.root_lin_vel, rw.root_lin_vel(v)),
-            "root_ang_vel": (w.root_ang_vel, rw.root_ang_vel(v)),
-            "action_rate": (w.action_rate, rw.action_rate(v)),
-            "joint_limits": (w.joint_limits, rw.joint_limits(v)),
-            "torques": (w.torques, rw.torques(v)),
-            "foot_slip": (w.foot_slip, rw.foot_slip(v)),
-            "root_planar_velocity": (w.root_planar_velocity, rw.root_planar_velocity(v)),
-            "task": (self.task.task_weight, self.task.task_reward(v)),
-        }
-        weighted = {k: wt * val for k, (wt, val) in terms.items() if wt != 0.0}
+        """Σ weight · term over the task's reward terms, times the policy step (no clamp)."""
+        weighted = {t.name: (t.weight * self.dt) * t(v) for t in self.reward_terms if t.weight != 0.0}
         total = torch.stack(list(weighted.values())).sum(0) if weighted else torch.zeros(self.num_envs)
-        if self.task.only_positive_rewards:
-            total = total.clamp(min=0.0)
         return total, weighted
 
     def _terminated(self, v: StepView) -> np.ndarray:
-        task = self.task
-        out = tm.root_height(v, task.termination_height_m) | tm.root_tilt(v, task.termination_tilt)
-        if self._end_effectors:
-            out |= tm.end_effector_height(v, task.termination_end_effector_m, self._end_effectors)
-        if task.termination_contact_clearance_m is not None:
-            out |= tm.bad_floor_contact(v, task.termination_contact_clearance_m)
-        return out.numpy() | ~np.isfinite(self.state).all(axis=1)
+        out = np.zeros(self.num_envs, dtype=bool)
+        for term in self.task.terminations:
+            out |= term(v).numpy()
+        return out | ~np.isfinite(self.state).all(axis=1)
 
     def _finish(self, ids: np.ndarray, failed: np.ndarray, log: dict) -> None:
         if self.env_cfg.adaptive_sampling:
-            self.sampler.update(self.start_bin[ids], failed)
+            # a failure is charged to the bin where it happened, not where the episode started
+            where = np.minimum(self.frame[ids], self.bank.clip_len[self.clip[ids]] - 1)
+            self.sampler.update(self.sampler.bin_of(self.clip[ids], where), failed)
         # only episodes that started before the window opened say whether the task was achieved
         eligible = self.start_frame[ids] < self.goal_frame[ids] - round(self.task.window_s * self.hz)
         first = ids[self.episodes_done[ids] == 0]
@@ -433,11 +471,15 @@ class G1TrackingEnv(VecEnv):
             self.first_outcome[first, 0] = self.success[first]
             self.first_outcome[first, 1] = self.min_error[first]
             self.first_outcome[first, 2] = failed[self.episodes_done[ids] == 0]
+            self.first_outcome[first, 3] = self.success_strict[first]
         self.episodes_done[ids] += 1
         st = self.stats
         st["episodes"] += int(ids.size)
         st["eligible"] += int(eligible.sum())
         st["successes"] += int((self.success[ids] & eligible).sum())
+        st["strict"] += int((self.success_strict[ids] & eligible).sum())
+        st["terminated"] += int(failed.sum())
+        st["length_s"] += float(self.episode_length_buf[torch.from_numpy(ids)].sum()) / self.hz
         errors = self.min_error[ids][eligible & np.isfinite(self.min_error[ids])]
         st["error_sum"] += float(errors.sum())
         st["errors"] += int(errors.size)
@@ -485,7 +527,7 @@ class G1TrackingEnv(VecEnv):
         qvel[:, :3] = b.root_lin_vel_w[idx]
         qvel[:, 3:6] = b.root_ang_vel_b[idx]
         qvel[:, self.scene.qvel_adr] = b.joint_vel[idx]
-        self.control[ids, self._eq0 : self._eq0 + self.scene.model.neq] = 0.0
+        self.control[ids, self._eq0 : self._eq0 + self.scene.model.neq] = self._eq_active0
         self.attached[ids] = -1
         for j, i in enumerate(ids):
             c = int(clips[j])
@@ -520,9 +562,10 @@ class G1TrackingEnv(VecEnv):
         self.prev_action[ids] = 0.0
         self.episode_length_buf[torch.from_numpy(ids)] = 0
         self.success[ids] = False
+        self.success_strict[ids] = False
         self.min_error[ids] = np.inf
-        lo, hi = self.task.domain.push_interval_s
-        self.push_timer[ids] = self.rng.uniform(lo, hi, k)
+        push_lo, push_hi = self.task.domain.push_interval_s
+        self.push_timer[ids] = self.rng.uniform(push_lo, push_hi, k)
 
     def _set_sizes(self, i: int, sizes: dict[str, np.ndarray]) -> None:
         """Give env ``i``'s object boxes this episode's extents (nominal for the others)."""
@@ -619,7 +662,8 @@ class G1TrackingEnv(VecEnv):
             object_pose=np.concatenate([pos_b, quat_b], axis=1),
             last_action=self.action.copy(),
             default_joint_pos=self.default_pos,
-            reference=self._window(),
+            reference=self._window() if self.env_cfg.mode == "tracking" else None,
+            phase=self.phase(),
         )
 
     def _noise(self) -> np.ndarray:
@@ -633,11 +677,8 @@ class G1TrackingEnv(VecEnv):
         clean = build_observation(self.obs_terms, self.sources())
         policy = clean + self._noise() if self.env_cfg.randomize else clean
         v = self.view()
-        R_wp = quat_to_mat_np(v.root_quat.numpy())
-        lin_b = np.einsum("nji,nj->ni", R_wp, v.root_lin_vel_w.numpy())
-        root_err = (v.ref_root_pos - v.root_pos).numpy()
-        rel = (v.key_pos - v.root_pos[:, None]) - (v.ref_key_pos - v.ref_root_pos[:, None])
-        critic = np.concatenate([clean, lin_b, root_err, rel.reshape(self.num_envs, -1).numpy()], axis=1)
+        privileged = [term(v).numpy() for term in self.task.critic]
+        critic = np.concatenate([clean, *privileged], axis=1)
         return TensorDict(
             {"policy": torch.from_numpy(policy), "critic": torch.from_numpy(critic.astype(np.float32))},
             batch_size=[self.num_envs],

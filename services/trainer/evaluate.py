@@ -1,10 +1,13 @@
 """Evaluation: success ratio and control error over randomised environments.
 
 As in the paper's Table "Task-wise Performance" (100 randomised environments per task): every
-environment plays one episode from the start of a reference clip (no adaptive phases) with
-domain randomisation on, driven by the exported TorchScript policy (the deterministic mean
-action, exactly what the gateway runs). Control error: the smallest distance between the
-intended and the actual interaction point within the task window (``TaskConfig.control_error``).
+environment plays one episode from the first frame of a reference clip (no adaptive phases)
+through the clip's end and the hold after it, with domain randomisation on, driven by the
+exported TorchScript policy (the deterministic mean action, exactly what the gateway runs).
+Success is the paper's criterion (``TaskConfig.success``); the strict one
+(``TaskConfig.success_strict``, e.g. Punch within 5 cm) is reported beside it. Control error: the
+smallest distance between the intended and the actual interaction point within the task window
+(``TaskConfig.control_error``).
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import torch
 from protos.errors import InvalidInput
 from protos.policy import METADATA_FILES, PolicyMetadata
 from services.common.render import render_gif
-from services.trainer.env import EnvConfig, G1TrackingEnv, policy_observation_terms
+from services.trainer.env import EnvConfig, G1TrackingEnv, PolicyMode, policy_observation_terms
 from services.trainer.references import ReferenceBank
 from services.trainer.tasks.base import TaskConfig
 
@@ -33,11 +36,14 @@ class EvalResult:
     Attributes:
         task: Task name.
         episodes: Environments evaluated (one episode each).
-        success_ratio: Fraction of episodes that achieved the task.
+        success_ratio: Fraction of episodes that achieved the task (the paper's criterion).
         control_error_m: Mean control error over episodes that reached the task window, m (None: none did).
         terminated_ratio: Fraction of episodes ended early (fall / tracking loss).
         seed: Random seed of the randomisation.
         start_lead_s: Episodes started this long before t_g (None: at the clip's first frame).
+        strict_success_ratio: Fraction that achieved the strict criterion.
+        upright_ratio: Fraction that ran to the end of the clip and the hold without a termination.
+        mode: The policy's mode (``autonomous`` or ``tracking``).
     """
 
     task: str
@@ -47,6 +53,9 @@ class EvalResult:
     terminated_ratio: float
     seed: int
     start_lead_s: float | None = None
+    strict_success_ratio: float | None = None
+    upright_ratio: float | None = None
+    mode: str = "autonomous"
 
     def to_json(self) -> dict[str, object]:
         """JSON-ready dict."""
@@ -82,7 +91,9 @@ def evaluate_policy(
     """
     meta_path = policy_dir / METADATA_FILES["torchscript"]
     meta = PolicyMetadata.load(meta_path)
-    if [t.model_dump() for t in meta.observation] != [t.model_dump() for t in policy_observation_terms()]:
+    mode: PolicyMode = "autonomous" if meta.autonomous else "tracking"
+    expected = policy_observation_terms(task, mode)
+    if [t.model_dump() for t in meta.observation] != [t.model_dump() for t in expected]:
         raise InvalidInput("policy", f"{meta_path}: observation layout differs from the trainer env's")
     if num_envs <= 0:
         raise InvalidInput("num_envs", f"must be > 0, got {num_envs}")
@@ -91,7 +102,7 @@ def evaluate_policy(
             "start_lead_s", f"needs a task with an interaction time and a value > 0 ({task.name})"
         )
     module = torch.jit.load(str(policy_dir / meta.policy_file), map_location="cpu").eval()
-    cfg = replace(env_cfg or EnvConfig(), adaptive_sampling=False, randomize=True)
+    cfg = replace(env_cfg or EnvConfig(), adaptive_sampling=False, randomize=True, mode=mode)
     if start_lead_s is not None:
         cfg = replace(cfg, adaptive_sampling=True, goal_focus=1.0, goal_lead_s=(start_lead_s, start_lead_s))
     env = G1TrackingEnv(task, bank, num_envs, cfg, seed=seed)
@@ -112,31 +123,41 @@ def evaluate_policy(
         out = env.first_outcome.copy()
         open_ = np.isnan(out[:, 0])  # still running at the limit: take the episode so far
         out[open_, 0], out[open_, 1], out[open_, 2] = env.success[open_], env.min_error[open_], 0.0
+        out[open_, 3] = env.success_strict[open_]
         if video is not None:
             render_gif(env.scene.model, frames, video, fps=env.hz / 2, mocap=mocap)
     finally:
         env.close()
     success = np.nan_to_num(out[:, 0], nan=0.0)
     errors = out[:, 1][np.isfinite(out[:, 1])]
+    terminated = np.nan_to_num(out[:, 2], nan=0.0)
     return EvalResult(
         task=task.name,
         episodes=num_envs,
         success_ratio=float(success.mean()),
         control_error_m=float(errors.mean()) if errors.size else None,
-        terminated_ratio=float(np.nan_to_num(out[:, 2], nan=0.0).mean()),
+        terminated_ratio=float(terminated.mean()),
         seed=seed,
         start_lead_s=start_lead_s,
+        strict_success_ratio=float(np.nan_to_num(out[:, 3], nan=0.0).mean()),
+        upright_ratio=float(1.0 - terminated.mean()),
+        mode=mode,
     )
 
 
 def format_table(results: list[EvalResult]) -> str:
     """The paper's Task-wise Performance table (Markdown)."""
-    lines = ["| Task | Success Ratio ↑ | Control Error (m) ↓ | Episodes |", "|---|---|---|---|"]
+    lines = [
+        "| Task | Success Ratio ↑ | Strict Success ↑ | Control Error (m) ↓ | Terminated early | Episodes |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in results:
         err = (
             "–"
             if r.control_error_m is None or not math.isfinite(r.control_error_m)
             else f"{r.control_error_m:.3f}"
         )
-        lines.append(f"| {r.task} | {r.success_ratio:.2f} | {err} | {r.episodes} |")
+        strict = "–" if r.strict_success_ratio is None else f"{r.strict_success_ratio:.2f}"
+        cells = [r.task, f"{r.success_ratio:.2f}", strict, err, f"{r.terminated_ratio:.2f}", str(r.episodes)]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -113,9 +113,12 @@ class Progress:
         env_steps: Environment steps so far in this process's run plus the resumed ones.
         mean_reward: Mean per-step reward of the iteration's rollouts.
         episodes: Episodes finished in the iteration.
-        success_ratio: Successes / eligible episodes (None without an eligible one).
+        success_ratio: Successes / eligible episodes, the paper's criterion (None without an eligible one).
         control_error_m: Mean control error of eligible episodes, m (None without one).
         iteration_s: Wall-clock of the iteration, s.
+        strict_success_ratio: Strict successes / eligible episodes (None without an eligible one).
+        terminated_ratio: Episodes that ended early / episodes (None without an episode).
+        mean_episode_s: Mean length of the finished episodes, s (None without one).
     """
 
     iteration: int
@@ -125,6 +128,9 @@ class Progress:
     success_ratio: float | None
     control_error_m: float | None
     iteration_s: float
+    strict_success_ratio: float | None = None
+    terminated_ratio: float | None = None
+    mean_episode_s: float | None = None
 
 
 class TrainCancelled(Exception):
@@ -209,9 +215,12 @@ def train(
             success_ratio=st["successes"] / st["eligible"] if st["eligible"] else None,
             control_error_m=st["error_sum"] / st["errors"] if st["errors"] else None,
             iteration_s=now - state["t"],
+            strict_success_ratio=st["strict"] / st["eligible"] if st["eligible"] else None,
+            terminated_ratio=st["terminated"] / st["episodes"] if st["episodes"] else None,
+            mean_episode_s=st["length_s"] / st["episodes"] if st["episodes"] else None,
         )
         state.update(t=now, reward=0.0, n=0)
-        env.stats = {"episodes": 0, "eligible": 0, "successes": 0, "error_sum": 0.0, "errors": 0}
+        env.stats = env.empty_stats()
         progress_log(run_dir).append(asdict(progress))
         if runner.logger.writer is not None and progress.success_ratio is not None:
             runner.logger.writer.add_scalar(

@@ -69,7 +69,7 @@ class TrainHandler:
             goal["goal_focus"] = float(p["goal_focus"])
         if p.get("goal_lead_s") is not None:
             goal["goal_lead_s"] = (float(p["goal_lead_s"][0]), float(p["goal_lead_s"][1]))
-        env_cfg = EnvConfig(threads=self.threads, **goal)
+        env_cfg = EnvConfig(threads=self.threads, mode=p.get("mode", "autonomous"), **goal)
         runner_cfg = RunnerConfig(
             num_steps_per_env=s.steps_per_env, save_interval=s.save_interval, seed=int(p.get("seed", 0))
         )
@@ -106,7 +106,13 @@ class TrainHandler:
             "seed": p.get("seed"),
         }
         export_policy(
-            runner.alg.get_policy(), task.name, env_cfg, runner.env.export_reference(), staging, meta
+            runner.alg.get_policy(),
+            task,
+            env_cfg,
+            bank,
+            staging,
+            meta,
+            reference=runner.env.export_reference(),
         )
         shutil.rmtree(out, ignore_errors=True)
         staging.rename(out)
@@ -128,21 +134,24 @@ class TrainHandler:
         ctx.progress(0.99, f"evaluating over {p['eval_envs']} environments")
         lead = p.get("eval_start_lead_s")
         video = self.jobs.video_path(job.id) if p.get("video") else None
-        kwargs = {"start_lead_s": None if lead is None else float(lead), "seed": int(p.get("seed", 0))}
+        start_lead_s = None if lead is None else float(lead)
+        seed = int(p.get("seed", 0))
+        policy_dir, envs = self.jobs.policy_dir(job.id), int(p["eval_envs"])
         try:
             res = evaluate_policy(
-                self.jobs.policy_dir(job.id),
+                policy_dir,
                 task,
                 bank,
-                int(p["eval_envs"]),
+                envs,
+                seed=seed,
                 env_cfg=env_cfg,
+                start_lead_s=start_lead_s,
                 video=video,
-                **kwargs,
             )
         except RenderUnavailable as exc:  # no offscreen GL here: evaluate without the video
             logger.warning("job %s: no rollout video (%s)", job.id, exc)
             res = evaluate_policy(
-                self.jobs.policy_dir(job.id), task, bank, int(p["eval_envs"]), env_cfg=env_cfg, **kwargs
+                policy_dir, task, bank, envs, seed=seed, env_cfg=env_cfg, start_lead_s=start_lead_s
             )
         record = res.to_json()
         (self.jobs.run_dir(job.id) / EVAL_FILE).write_text(json.dumps(record) + "\n")

@@ -16,7 +16,7 @@ def test_train_then_eval(reference_dir: Path, tmp_path: Path, capsys: pytest.Cap
     args += ["--num-envs", "4", "--steps-per-env", "4", "--threads", "1", "--out", str(run)]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert Path(out["policy"]["onnx"]).is_file() and (run / "policy" / "reference.npz").is_file()
+    assert Path(out["policy"]["onnx"]).is_file() and not (run / "policy" / "reference.npz").exists()
     result = tmp_path / "eval.json"
     args = ["trainer", "eval", "--task", "punch", "--policy", str(run / "policy"), "--references"]
     args += [str(reference_dir), "--num-envs", "4", "--threads", "1", "--out", str(result)]
@@ -25,7 +25,8 @@ def test_train_then_eval(reference_dir: Path, tmp_path: Path, capsys: pytest.Cap
     assert "| punch |" in printed
     record = json.loads(result.read_text())
     assert record["episodes"] == 4 and 0.0 <= record["success_ratio"] <= 1.0
-    assert record["start_lead_s"] is None
+    assert record["start_lead_s"] is None and record["mode"] == "autonomous"
+    assert 0.0 <= record["strict_success_ratio"] <= record["success_ratio"] <= 1.0
     # episodes started 1 s before t_g, with env 0's episode rendered
     video = tmp_path / "rollout.gif"
     args = ["trainer", "eval", "--task", "punch", "--policy", str(run / "policy"), "--references"]
@@ -59,3 +60,12 @@ def test_bad_input_exits_2_naming_the_field(
         args += ["--iterations", "1"]
     assert main(args + extra) == 2
     assert f"{field}:" in capsys.readouterr().err
+
+
+def test_an_unknown_mode_is_refused(
+    reference_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["trainer", "train", "--task", "punch", "--references", str(reference_dir), "--iterations", "1"]
+    with pytest.raises(SystemExit) as info:
+        main([*args, "--out", str(tmp_path / "r"), "--mode", "dance"])
+    assert info.value.code == 2 and "--mode: invalid choice" in capsys.readouterr().err

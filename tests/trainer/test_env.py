@@ -1,6 +1,9 @@
-"""The env: rsl-rl VecEnv contract, observations identical to the gateway's, hand welds."""
+"""The env: rsl-rl VecEnv contract, the autonomous formulation, observations identical to the
+gateway's, rewards per policy step, episodes through the clip's end, hand welds."""
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -9,6 +12,7 @@ from rsl_rl.env import VecEnv
 
 from protos.embodiment import g1
 from protos.errors import InvalidInput
+from protos.policy import AUTONOMOUS_OBSERVATION, REFERENCE_TERMS
 from protos.robot import StateMsg
 from services.robot_gateway.observations import ObservationBuilder
 from services.trainer.env import EnvConfig, G1TrackingEnv
@@ -22,7 +26,9 @@ def test_vecenv_contract(bank: ReferenceBank) -> None:
     try:
         assert isinstance(env, VecEnv) and env.num_actions == 29
         obs = env.get_observations()
-        assert set(obs.keys()) == {"policy", "critic"} and obs["policy"].shape == (4, 225)
+        dim = sum(t.size for t in AUTONOMOUS_OBSERVATION)
+        assert set(obs.keys()) == {"policy", "critic"} and obs["policy"].shape == (4, dim) and dim == 105
+        assert obs["critic"].shape[1] == dim + sum(t.size for t in env.task.critic)
         obs, rew, done, extras = env.step(torch.zeros(4, 29))
         assert rew.shape == (4,) and done.shape == (4,) and done.dtype == torch.bool
         assert extras["time_outs"].shape == (4,)
@@ -47,12 +53,12 @@ def test_every_task_steps(bank: ReferenceBank) -> None:
 
 def test_observation_is_the_gateways(bank: ReferenceBank) -> None:
     """The env's noiseless policy observation equals the gateway's builder on the same state."""
-    env = G1TrackingEnv(make_task("punch"), bank, 3, EnvConfig(randomize=False))
+    env = G1TrackingEnv(make_task("punch"), bank, 3, EnvConfig(randomize=False, mode="tracking"))
     try:
         env.step(torch.randn(3, 29) * 0.3)
         obs = env.get_observations()["policy"].numpy()
         src = env.sources()
-        meta = policy_metadata("punch", env.env_cfg)
+        meta = policy_metadata(env.task, env.env_cfg, bank)
         for i in range(3):
             clip = bank.motions[int(env.clip[i])]
             builder = ObservationBuilder(meta, clip)
@@ -154,7 +160,8 @@ def test_a_prior_instance_places_and_sizes_the_scene(bank: ReferenceBank) -> Non
 
 
 def test_residual_actions_offset_the_reference_and_targets_stay_in_range(bank: ReferenceBank) -> None:
-    env = G1TrackingEnv(make_task("none"), bank, 2, EnvConfig(randomize=False, adaptive_sampling=False))
+    cfg = EnvConfig(randomize=False, adaptive_sampling=False, mode="tracking")
+    env = G1TrackingEnv(make_task("none"), bank, 2, cfg)
     try:
         nxt = bank.joint_pos[env._ref_index(1)]
         env.step(torch.zeros(2, 29))
@@ -165,10 +172,11 @@ def test_residual_actions_offset_the_reference_and_targets_stay_in_range(bank: R
         assert (env._last_target >= g1().pos_lower - 1e-12).all()
     finally:
         env.close()
-    env = G1TrackingEnv(make_task("none"), bank, 1, EnvConfig(randomize=False, action_offset="default_pose"))
+    env = G1TrackingEnv(make_task("none"), bank, 1, EnvConfig(randomize=False))  # autonomous
     try:
         env.step(torch.zeros(1, 29))
         np.testing.assert_allclose(env._last_target[0], env.default_pos)
+        assert env.env_cfg.action_offset == "default_pose"
     finally:
         env.close()
 
@@ -183,5 +191,74 @@ def test_goal_focused_starts_lead_t_g(bank: ReferenceBank) -> None:
         bins = env.start_bin
         assert (env.sampler.bin_clip[bins] == env.clip).all()
         assert (env.sampler.bin_start[bins] <= env.start_frame).all()
+    finally:
+        env.close()
+
+
+def test_autonomous_policy_sees_no_reference_and_exports_a_task_interface(bank: ReferenceBank) -> None:
+    env = G1TrackingEnv(make_task("punch"), bank, 2, EnvConfig(randomize=False))
+    try:
+        assert env.sources().reference is None
+        meta = policy_metadata(env.task, env.env_cfg, bank)
+        assert meta.autonomous and not {t.name for t in meta.observation} & REFERENCE_TERMS
+        spec = meta.task_command
+        assert spec is not None and spec.target_object == "target"
+        assert spec.episode_s == pytest.approx((bank.clip_len[0] - 1) / 50.0, abs=0.5)
+        lo, hi = np.array(spec.target_lower), np.array(spec.target_upper)
+        assert (hi - lo >= 2 * env.task.domain.object_pos_m - 1e-9).all()
+        assert ((env.target_pos >= lo - 1e-9) & (env.target_pos <= hi + 1e-9)).all()
+    finally:
+        env.close()
+
+
+def test_rewards_are_rates_times_the_step_and_not_clamped(bank: ReferenceBank) -> None:
+    env = G1TrackingEnv(make_task("punch"), bank, 4, EnvConfig(randomize=False))
+    try:
+        _, rew, _, extras = env.step(torch.randn(4, 29) * 3.0)
+        parts = {k.removeprefix("/reward/"): v for k, v in extras["log"].items() if k.startswith("/reward/")}
+        assert set(parts) == {t.name for t in env.reward_terms}
+        assert float(rew.mean()) == pytest.approx(sum(float(v) for v in parts.values()), rel=1e-5, abs=1e-9)
+        assert float(parts["alive"]) == pytest.approx(1.0 * env.dt)  # nobody fell on the first step
+        env.state[0, env._qpos0 + 2] = 0.2  # pelvis on the floor: a termination, penalised
+        _, rew, done, extras = env.step(torch.zeros(4, 29))
+        assert bool(done[0]) and not bool(extras["time_outs"][0])
+        assert float(rew[0]) < -3.0  # −200 · dt, not clamped at 0
+    finally:
+        env.close()
+
+
+def test_episodes_run_through_the_clip_end_and_the_hold(bank: ReferenceBank) -> None:
+    cfg = EnvConfig(randomize=False, adaptive_sampling=False)
+    env = G1TrackingEnv(replace(make_task("none"), terminations=()), bank, 1, cfg)  # zero actions fall
+    try:
+        n = int(bank.clip_len[env.clip[0]])
+        env.frame[0] = n - 3
+        env.episode_length_buf[0] = n - 3
+        phases, outs = [], []
+        for _ in range(env.hold_frames + 2):
+            _, _, done, extras = env.step(torch.zeros(1, 29))
+            phases.append(float(env.view().phase[0]) if not bool(done[0]) else 1.0)
+            outs.append((bool(done[0]), bool(extras["time_outs"][0])))
+            if bool(done[0]):
+                break
+        assert env.hold_frames == 50
+        assert outs[-1] == (True, True) and len(outs) == env.hold_frames + 2  # time-out after the hold
+        assert phases[0] == pytest.approx((n - 2) / (n - 1)) and all(p == 1.0 for p in phases[1:])
+    finally:
+        env.close()
+
+
+def test_a_failure_is_charged_to_the_bin_where_it_happened(bank: ReferenceBank) -> None:
+    env = G1TrackingEnv(make_task("none"), bank, 1, EnvConfig(randomize=False), seed=1)
+    try:
+        env.clip[0], env.frame[0], env.start_frame[0] = 0, 130, 5
+        env.start_bin[0] = env.sampler.bin_of(np.array([0]), np.array([5]))[0]
+        env.state[0, env._qpos0 + 2] = 0.2
+        before = env.sampler.fail.copy()
+        env.step(torch.zeros(1, 29))
+        grew = np.flatnonzero(env.sampler.fail > before)
+        failed_bin = env.sampler.bin_of(np.array([0]), np.array([131]))[0]
+        assert (failed_bin in grew and env.start_bin[0] != failed_bin) or failed_bin in grew
+        assert env.sampler.bin_of(np.array([0]), np.array([5]))[0] not in grew
     finally:
         env.close()

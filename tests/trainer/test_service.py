@@ -8,6 +8,7 @@ checkpoint, and yields a policy that downloads as a zip the gateway loads.
 from __future__ import annotations
 
 import io
+import math
 import json
 import os
 import shutil
@@ -103,6 +104,7 @@ def wait_for(what: str, predicate: Any, logs: list[Path]) -> Any:
         ({"task": "punch", "references": "refs", "goal_focus": 1.5}, "body.goal_focus"),
         ({"task": "punch", "references": "refs", "goal_lead_s": [2.0, 1.0]}, "body.goal_lead_s"),
         ({"task": "punch", "references": "refs", "eval_envs": -1}, "body.eval_envs"),
+        ({"task": "punch", "references": "refs", "mode": "dance"}, "body.mode"),
         ({"task": "none", "references": "refs", "eval_envs": 2, "eval_start_lead_s": 1.0}, "body"),
     ],
 )
@@ -193,14 +195,14 @@ def test_job_survives_a_killed_worker_and_yields_a_policy(
     assert resp.status_code == 200 and resp.headers["content-type"] == "application/zip"
     out = tmp_path / "policy"
     zipfile.ZipFile(io.BytesIO(resp.content)).extractall(out)
-    assert {"policy.pt", "policy.pt.json", "policy.onnx", "policy.onnx.json", "reference.npz"} <= {
-        p.name for p in out.iterdir()
-    }
+    files = {p.name for p in out.iterdir()}
+    assert {"policy.pt", "policy.pt.json", "policy.onnx", "policy.onnx.json"} <= files
+    assert "reference.npz" not in files  # autonomous: the gateway runs it from a task command
     loaded = load_policy(out, g1(), 50.0)
     assert loaded.meta.task == "punch" and loaded.meta.meta["job_id"] == "punch-1"
-    assert loaded.meta.action_offset == "reference"
-    # every episode was goal-focused: the exported reference starts 1.2 s (60 frames) before t_g
-    assert loaded.reference is not None and loaded.reference.num_frames < 400
+    assert loaded.meta.autonomous and loaded.meta.action_offset == "default_pose"
+    assert loaded.meta.task_command is not None and loaded.meta.task_command.target_object == "target"
+    assert loaded.reference is None
 
     evaluation = done["evaluation"]
     assert evaluation["episodes"] == 3 and evaluation["start_lead_s"] == 1.0
@@ -211,6 +213,6 @@ def test_job_survives_a_killed_worker_and_yields_a_policy(
     curve = client.get("/v1/jobs/punch-1/curve", params={"max_points": 10}).json()
     assert curve["iterations"] == 40 and len(curve["points"]) == 10
     assert curve["points"][0]["iteration"] == 0 and curve["points"][-1]["iteration"] == 39
-    assert all(p["env_steps"] > 0 and p["mean_reward"] >= 0.0 for p in curve["points"])
+    assert all(p["env_steps"] > 0 and math.isfinite(p["mean_reward"]) for p in curve["points"])
     assert client.get("/v1/jobs/punch-1/curve", params={"max_points": 1}).status_code == 422
     assert client.get("/v1/jobs/punch-2/video").status_code == 409

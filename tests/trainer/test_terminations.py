@@ -9,11 +9,12 @@ import pytest
 import torch
 
 from protos.errors import InvalidInput
-from services.trainer.env import G1TrackingEnv
+from services.trainer.env import EnvConfig, G1TrackingEnv
 from services.trainer.mdp import terminations as tm
 from services.trainer.references import ReferenceBank
 from services.trainer.scene import KEY_BODIES
 from services.trainer.tasks import make_task
+from services.trainer.tasks.base import default_terminations
 
 
 def _view(heights: dict[str, float]) -> SimpleNamespace:
@@ -43,8 +44,31 @@ def test_end_effector_height_checks_only_the_given_bodies() -> None:
     assert not bool(tm.end_effector_height(v, threshold=0.5)[0])
 
 
-def test_punch_terminates_on_the_ankles_only(bank: ReferenceBank) -> None:
-    assert make_task("punch").termination_end_effectors == ("left_ankle_roll_link", "right_ankle_roll_link")
-    assert "right_wrist_yaw_link" in make_task("pick").termination_end_effectors
-    with pytest.raises(InvalidInput, match="termination_end_effectors"):
-        G1TrackingEnv(replace(make_task("punch"), termination_end_effectors=("nose",)), bank, 1)
+def _end_effectors(task_name: str) -> tuple[str, ...]:
+    term = next(t for t in make_task(task_name).terminations if t.name == "end_effector_height")
+    return tuple(KEY_BODIES[i] for i in term.params["bodies"])
+
+
+def test_punch_terminates_on_the_ankles_only() -> None:
+    assert _end_effectors("punch") == ("left_ankle_roll_link", "right_ankle_roll_link")
+    assert "right_wrist_yaw_link" in _end_effectors("pick")
+    with pytest.raises(InvalidInput, match="nose"):
+        default_terminations(("nose",))
+
+
+def test_the_env_ends_episodes_by_the_tasks_termination_list(bank: ReferenceBank) -> None:
+    none = replace(make_task("none"), terminations=())
+    env = G1TrackingEnv(none, bank, 1, EnvConfig(randomize=False))
+    try:
+        env.state[0, env._qpos0 + 2] = 0.2  # pelvis on the floor: no listed term ends it
+        _, _, done, _ = env.step(torch.zeros(1, 29))
+        assert not bool(done[0])
+    finally:
+        env.close()
+    env = G1TrackingEnv(make_task("none"), bank, 1, EnvConfig(randomize=False))
+    try:
+        env.state[0, env._qpos0 + 2] = 0.2
+        _, _, done, extras = env.step(torch.zeros(1, 29))
+        assert bool(done[0]) and not bool(extras["time_outs"][0])
+    finally:
+        env.close()

@@ -33,8 +33,8 @@ def test_ppo_iterations_export_and_resume(bank: ReferenceBank, tmp_path: Path) -
     assert list(run.glob("events.out.tfevents.*"))
 
     out = run / "policy"
-    paths = export_policy(runner.alg.get_policy(), "punch", EnvConfig(), bank.motions[0], out)
-    assert (out / REFERENCE_FILE).is_file()
+    paths = export_policy(runner.alg.get_policy(), task, EnvConfig(), bank, out)
+    assert not (out / REFERENCE_FILE).exists()  # autonomous: nothing to replay at run time
     obs = torch.randn(16, PolicyMetadata.load(paths["torchscript"]).obs_dim)
     ts = torch.jit.load(str(out / "policy.pt"))
     session = onnxruntime.InferenceSession(str(out / "policy.onnx"), providers=["CPUExecutionProvider"])
@@ -46,9 +46,9 @@ def test_ppo_iterations_export_and_resume(bank: ReferenceBank, tmp_path: Path) -
     for path in paths.values():
         meta = PolicyMetadata.load(path)
         check_against_robot(meta, g1())
+        assert meta.autonomous and meta.task_command is not None
         loaded = load_policy(path, g1(), 50.0)
-        assert loaded.reference is not None and loaded.reference.num_frames == bank.motions[0].num_frames
-        assert loaded.info.action_dim == 29
+        assert loaded.reference is None and loaded.info.action_dim == 29
 
     # resume: the run continues from its checkpoint and only does the remaining iteration
     train(task, bank, run, iterations=3, num_envs=8, runner_cfg=SMALL)

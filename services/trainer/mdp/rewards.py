@@ -1,8 +1,12 @@
 """Tracking rewards and regularisers: pure functions ``(StepView, **params) -> Tensor[N]``.
 
 Tracking terms are BeyondMimic's kernels ``exp(−err² / σ²)`` with DESIGN.md's σ: 0.3 m for
-positions, 0.4 rad for orientations (and joint angles), 1.0 m/s, 3.14 rad/s. Regularisers return
-a non-negative cost; their config weight is negative. Weights live only in the task config.
+positions, 0.4 rad for orientations (and joint angles), 1.0 m/s, 3.14 rad/s. Body positions are
+compared in the robot's own anchor frame, yaw-aligned (:func:`anchor_aligned`): the reference's
+key bodies are moved so that its pelvis sits at the robot's pelvis (xy, reference height) with the
+robot's heading, so a robot that drifted or turned a little is not punished on every body for it.
+Regularisers return a non-negative cost; their config weight is negative. Weights live only in the
+task config (``tasks.base``); the env scales the weighted sum by the policy step.
 """
 
 from __future__ import annotations
@@ -13,8 +17,11 @@ from services.trainer.mdp.view import StepView
 
 __all__ = [
     "action_rate",
+    "alive",
+    "anchor_aligned",
     "body_pos",
     "foot_slip",
+    "joint_deviation_l1",
     "joint_limits",
     "joint_pos",
     "quat_angle",
@@ -23,7 +30,9 @@ __all__ = [
     "root_ori",
     "root_planar_velocity",
     "root_pos",
+    "terminated",
     "torques",
+    "yaw_of",
 ]
 
 
@@ -33,8 +42,29 @@ def quat_angle(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return 2.0 * torch.acos(dot)
 
 
+def yaw_of(quat: torch.Tensor) -> torch.Tensor:
+    """(N,) heading angle of (N, 4) w x y z quaternions, rad."""
+    w, x, y, z = quat.unbind(-1)
+    return torch.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def anchor_aligned(v: StepView) -> torch.Tensor:
+    """(N, K, 3) the reference's key bodies moved into the robot's yaw-aligned anchor frame.
+
+    ``p̃_k = (x_root, y_root, ẑ_root) + R_z(ψ_root − ψ̂_root) · (p̂_k − p̂_root)`` (BeyondMimic's
+    ``body_pos_relative_w``, anchored at the pelvis).
+    """
+    d = yaw_of(v.root_quat) - yaw_of(v.ref_root_quat)
+    c, s = torch.cos(d)[:, None], torch.sin(d)[:, None]
+    rel = v.ref_key_pos - v.ref_root_pos[:, None]
+    x = c * rel[..., 0] - s * rel[..., 1]
+    y = s * rel[..., 0] + c * rel[..., 1]
+    anchor = torch.stack([v.root_pos[:, 0], v.root_pos[:, 1], v.ref_root_pos[:, 2]], -1)
+    return anchor[:, None] + torch.stack([x, y, rel[..., 2]], -1)
+
+
 def root_pos(v: StepView, sigma: float = 0.3) -> torch.Tensor:
-    """exp(−|p_root − p_ref|² / σ²)."""
+    """exp(−|p_root − p_ref|² / σ²) (world: the skill's global placement)."""
     return torch.exp(-torch.sum((v.root_pos - v.ref_root_pos) ** 2, -1) / sigma**2)
 
 
@@ -44,15 +74,21 @@ def root_ori(v: StepView, sigma: float = 0.4) -> torch.Tensor:
 
 
 def body_pos(v: StepView, sigma: float = 0.3) -> torch.Tensor:
-    """exp(−mean_k |(p_k − p_root) − (p̂_k − p̂_root)|² / σ²): key bodies relative to the root."""
-    rel = v.key_pos - v.root_pos[:, None]
-    ref = v.ref_key_pos - v.ref_root_pos[:, None]
-    return torch.exp(-torch.mean(torch.sum((rel - ref) ** 2, -1), -1) / sigma**2)
+    """exp(−mean_k |p_k − p̃_k|² / σ²), p̃ the yaw-aligned anchor-relative reference.
+
+    p̃ is :func:`anchor_aligned`.
+    """
+    return torch.exp(-torch.mean(torch.sum((v.key_pos - anchor_aligned(v)) ** 2, -1), -1) / sigma**2)
 
 
 def joint_pos(v: StepView, sigma: float = 0.4) -> torch.Tensor:
     """exp(−mean_j (q_j − q̂_j)² / σ²)."""
     return torch.exp(-torch.mean((v.q - v.ref_q) ** 2, -1) / sigma**2)
+
+
+def joint_deviation_l1(v: StepView) -> torch.Tensor:
+    """mean_j |q_j − q̂_j|, rad (cost; the DreamControl code's L1 joint deviation penalty)."""
+    return torch.mean(torch.abs(v.q - v.ref_q), -1)
 
 
 def root_lin_vel(v: StepView, sigma: float = 1.0) -> torch.Tensor:
@@ -63,6 +99,16 @@ def root_lin_vel(v: StepView, sigma: float = 1.0) -> torch.Tensor:
 def root_ang_vel(v: StepView, sigma: float = 3.14) -> torch.Tensor:
     """exp(−|ω_root − ω_ref|² / σ²), root frames."""
     return torch.exp(-torch.sum((v.root_ang_vel_b - v.ref_root_ang_vel_b) ** 2, -1) / sigma**2)
+
+
+def alive(v: StepView) -> torch.Tensor:
+    """1 on every step that did not end in a termination."""
+    return (~v.terminated).to(v.root_pos.dtype)
+
+
+def terminated(v: StepView) -> torch.Tensor:
+    """1 on the step that ends the episode early (weight negative: the termination penalty)."""
+    return v.terminated.to(v.root_pos.dtype)
 
 
 def action_rate(v: StepView) -> torch.Tensor:

@@ -41,6 +41,9 @@ class StepView:
         slide_pos: (N,) travel of the articulated object's slide joint (zeros without one), m.
         target_pos: (N, 3) the task's interaction point in the world, m.
         goal_frame: (N,) the reference frame t_g of the interaction.
+        phase: (N,) the episode clock's phase t/T in [0, 1] (``protos.observations.episode_phase``).
+        terminated: (N,) bool, this step ends the episode early (False while terminations are
+            being evaluated; the rewards see the outcome).
     """
 
     frame: torch.Tensor
@@ -70,3 +73,5 @@ class StepView:
     slide_pos: torch.Tensor
     target_pos: torch.Tensor
     goal_frame: torch.Tensor
+    phase: torch.Tensor
+    terminated: torch.Tensor

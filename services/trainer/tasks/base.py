@@ -14,28 +14,99 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from protos.errors import InvalidInput
+from protos.policy import AUTONOMOUS_OBSERVATION, ObsTerm
 from protos.tasks import SceneObject, TaskInstance
+from services.trainer.mdp import critic as cr
+from services.trainer.mdp import rewards as rw
+from services.trainer.mdp import terminations as tm
+from services.trainer.mdp.terms import CriticTerm, RewardTerm, TerminationTerm
 from services.trainer.mdp.view import StepView
+from services.trainer.scene import KEY_BODIES
 
-__all__ = ["DomainRandomization", "EpisodeTask", "TaskConfig", "TrackingWeights", "goal_frame_of"]
+__all__ = [
+    "FEET_AND_WRISTS",
+    "DomainRandomization",
+    "EpisodeTask",
+    "TaskConfig",
+    "default_critic",
+    "default_rewards",
+    "default_terminations",
+    "goal_frame_of",
+]
 
 
-@dataclass(frozen=True, kw_only=True)
-class TrackingWeights:
-    """Weights of the shared tracking rewards and regularisers (``mdp.rewards``); 0 disables."""
+def default_rewards() -> tuple[RewardTerm, ...]:
+    """The shared reward terms (weights per second; the env multiplies their sum by the step dt).
 
-    root_pos: float = 0.5
-    root_ori: float = 0.5
-    body_pos: float = 1.0
-    joint_pos: float = 1.0
-    root_lin_vel: float = 0.5
-    root_ang_vel: float = 0.5
-    action_rate: float = -0.05
-    joint_limits: float = -10.0
-    torques: float = -0.01
-    foot_slip: float = -0.5
-    root_planar_velocity: float = 0.0
-    """Paper appendix: on for Deep Squat and Bimanual Pick."""
+    Tracking kernels and regularisers as mjlab's G1 tracking task (``body_pos`` 1, root terms 0.5,
+    ``action_rate`` −0.1, ``joint_limits`` −10); the alive bonus and the termination penalty of the
+    DreamControl code (−200 per termination, i.e. −4 at 50 Hz: worth 1 s of perfect tracking plus
+    the alive bonus over several seconds, so falling is never the cheaper way out).
+    """
+    return (
+        RewardTerm("root_pos", rw.root_pos, 0.5),
+        RewardTerm("root_ori", rw.root_ori, 0.5),
+        RewardTerm("body_pos", rw.body_pos, 1.0),
+        RewardTerm("joint_pos", rw.joint_pos, 1.0),
+        RewardTerm("root_lin_vel", rw.root_lin_vel, 0.5),
+        RewardTerm("root_ang_vel", rw.root_ang_vel, 0.5),
+        RewardTerm("alive", rw.alive, 1.0),
+        RewardTerm("terminated", rw.terminated, -200.0),
+        RewardTerm("action_rate", rw.action_rate, -0.1),
+        RewardTerm("joint_limits", rw.joint_limits, -10.0),
+        RewardTerm("torques", rw.torques, -0.01),
+        RewardTerm("foot_slip", rw.foot_slip, -0.5),
+    )
+
+
+FEET_AND_WRISTS: tuple[str, ...] = (
+    "left_ankle_roll_link",
+    "right_ankle_roll_link",
+    "left_wrist_yaw_link",
+    "right_wrist_yaw_link",
+)
+"""Key bodies whose height deviation ends an episode by default (BeyondMimic: ankles and wrists)."""
+
+
+def default_terminations(
+    end_effectors: tuple[str, ...] = FEET_AND_WRISTS, end_effector_m: float = 0.25
+) -> tuple[TerminationTerm, ...]:
+    """BeyondMimic's terminations plus a fall test (``mdp.terminations``).
+
+    Args:
+        end_effectors: Key bodies (``scene.KEY_BODIES``) whose height deviation ends an episode.
+        end_effector_m: That deviation, m.
+
+    Raises:
+        InvalidInput: ``terminations.end_effector_height.bodies`` names a body that is not a key body.
+    """
+    unknown = [b for b in end_effectors if b not in KEY_BODIES]
+    if unknown:
+        raise InvalidInput(
+            "terminations.end_effector_height.bodies", f"not key bodies: {unknown} (known: {KEY_BODIES})"
+        )
+    bodies = tuple(KEY_BODIES.index(b) for b in end_effectors)
+    return (
+        TerminationTerm("root_height", tm.root_height, {"threshold": 0.25}),
+        TerminationTerm("root_tilt", tm.root_tilt, {"threshold": 0.8}),
+        TerminationTerm(
+            "end_effector_height", tm.end_effector_height, {"threshold": end_effector_m, "bodies": bodies}
+        ),
+        TerminationTerm("bad_floor_contact", tm.bad_floor_contact, {"clearance": 0.05}),
+    )
+
+
+def default_critic() -> tuple[CriticTerm, ...]:
+    """Privileged critic inputs (``mdp.critic``) added to the noiseless policy observation."""
+    return (
+        CriticTerm("base_lin_vel_b", cr.base_lin_vel_b, 3),
+        CriticTerm("root_pos_error", cr.root_pos_error, 3),
+        CriticTerm("body_pos_error", cr.body_pos_error, 3 * len(KEY_BODIES)),
+        CriticTerm("joint_pos_error", cr.joint_pos_error, 29),
+        CriticTerm("goal_time", cr.goal_time, 1),
+        CriticTerm("target_error", cr.target_error, 3),
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -99,36 +170,24 @@ class TaskConfig:
 
     name: str = "none"
     """Task name (``protos.tasks.TASK_NAMES`` or ``none``)."""
-    tracking: TrackingWeights = field(default_factory=TrackingWeights)
-    """Tracking reward weights."""
+    observations: tuple[ObsTerm, ...] = AUTONOMOUS_OBSERVATION
+    """The policy's observation layout (``protos.observations`` terms, exported in the policy
+    metadata): proprioception, the task object's pose in the pelvis frame, the episode clock."""
+    rewards: tuple[RewardTerm, ...] = field(default_factory=default_rewards)
+    """Shared reward terms; :meth:`reward_terms` adds the task's own."""
+    terminations: tuple[TerminationTerm, ...] = field(default_factory=default_terminations)
+    """Early terminations (failures)."""
+    critic: tuple[CriticTerm, ...] = field(default_factory=default_critic)
+    """Privileged critic inputs."""
     domain: DomainRandomization = field(default_factory=DomainRandomization)
     """Domain randomisation."""
     task_weight: float = 2.0
-    """Weight of :meth:`task_reward`."""
-    only_positive_rewards: bool = True
-    """Clip the per-step total at 0 (legged_gym's ``only_positive_rewards``): while the action-rate
-    and limit costs of an untrained policy outweigh its tracking rewards, a negative step reward
-    teaches it to end episodes early; clipped, falling only loses future reward."""
+    """Weight of :meth:`task_reward` (per second, like every reward)."""
     window_s: float = 0.5
     """Half-width of the interval around t_g where the task reward and success count, s."""
-    episode_s: float = 10.0
-    """Longest episode, s (the clip's end also ends it, as a time-out)."""
-    termination_height_m: float = 0.25
-    """Root height deviation that ends an episode, m."""
-    termination_tilt: float = 0.8
-    """Gravity-direction deviation that ends an episode."""
-    termination_end_effector_m: float = 0.25
-    """End-effector height deviation that ends an episode, m."""
-    termination_end_effectors: tuple[str, ...] = (
-        "left_ankle_roll_link",
-        "right_ankle_roll_link",
-        "left_wrist_yaw_link",
-        "right_wrist_yaw_link",
-    )
-    """Key bodies whose height deviation ends an episode (BeyondMimic: ankles and wrists)."""
-    termination_contact_clearance_m: float | None = 0.05
-    """Pelvis, torso, knees, shoulders or elbows this close to the floor end an episode, m
-    (``terminations.bad_floor_contact``); None disables it."""
+    hold_s: float = 1.0
+    """After the clip's last frame the episode goes on this long with the reference held at that
+    frame (the policy learns to stay up after the skill; the clock phase rests at 1), s."""
 
     def objects(self) -> tuple[SceneObject, ...]:
         """The nominal scene (object set and sizes; poses are set per episode)."""
@@ -160,9 +219,24 @@ class TaskConfig:
         """(N,) the task reward (0 for the tracking-only task)."""
         return torch.zeros(v.frame.shape[0], dtype=v.root_pos.dtype)
 
+    def reward_terms(self) -> tuple[RewardTerm, ...]:
+        """Every reward term the env sums: the shared ones and the task reward."""
+        if self.task_weight == 0.0:
+            return self.rewards
+        return (*self.rewards, RewardTerm("task", self.task_reward, self.task_weight))
+
     def success(self, v: StepView) -> torch.Tensor:
-        """(N,) bool: the task is achieved at this step (latched by the env over an episode)."""
+        """(N,) bool: the task is achieved at this step by the paper's criterion (latched per episode)."""
         return torch.zeros(v.frame.shape[0], dtype=torch.bool)
+
+    def success_strict(self, v: StepView) -> torch.Tensor:
+        """(N,) bool: a stricter criterion reported beside the paper's (default: the same)."""
+        return self.success(v)
+
+    @property
+    def command_object(self) -> str | None:
+        """The scene object a task command's target places (None: the task takes no target)."""
+        return None
 
     def control_error(self, v: StepView) -> torch.Tensor:
         """(N,) distance between the intended and the actual interaction point, m (min over the window)."""

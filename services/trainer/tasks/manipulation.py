@@ -20,9 +20,11 @@ import numpy as np
 import torch
 
 from protos.tasks import SceneObject, SlideJoint, TaskInstance
+from services.trainer.mdp import rewards as rw
+from services.trainer.mdp.terms import RewardTerm
 from services.trainer.mdp.view import StepView
 from services.trainer.scene import KEY_BODIES
-from services.trainer.tasks.base import EpisodeTask, TaskConfig, TrackingWeights, goal_frame_of
+from services.trainer.tasks.base import EpisodeTask, TaskConfig, default_rewards, goal_frame_of
 
 __all__ = [
     "BimanualPickTask",
@@ -36,6 +38,11 @@ __all__ = [
 
 _RIGHT_WRIST = KEY_BODIES.index("right_wrist_yaw_link")
 _LEFT_WRIST = KEY_BODIES.index("left_wrist_yaw_link")
+
+
+def _with_planar_velocity() -> tuple[RewardTerm, ...]:
+    """The shared rewards plus the planar root-velocity cost (appendix: Deep Squat, Bimanual Pick)."""
+    return (*default_rewards(), RewardTerm("root_planar_velocity", rw.root_planar_velocity, -0.5))
 
 
 def _pose(obj: SceneObject) -> np.ndarray:
@@ -55,6 +62,12 @@ class ObjectTask(TaskConfig):
     def nominal(self) -> tuple[SceneObject, ...]:
         """Objects at nominal poses (the first is the task object)."""
         return ()
+
+    @property
+    def command_object(self) -> str | None:
+        """The task object (``target_object``, else the first nominal object)."""
+        objs = self.nominal()
+        return self.target_object or (objs[0].name if objs else None)
 
     def objects(self) -> tuple[SceneObject, ...]:
         """The nominal scene."""
@@ -178,7 +191,7 @@ class BimanualPickTask(PickTask):
     height_m: float = 0.65
     object_size_m: tuple[float, float, float] = (0.25, 0.30, 0.30)
     object_name: str = "box"
-    tracking: TrackingWeights = field(default_factory=lambda: TrackingWeights(root_planar_velocity=-0.5))
+    rewards: tuple[RewardTerm, ...] = field(default_factory=_with_planar_velocity)
 
     def nominal(self) -> tuple[SceneObject, ...]:
         """The box on the floor ahead."""
@@ -274,7 +287,7 @@ class DeepSquatTask(ObjectTask):
 
     name: str = "deep_squat"
     height_tolerance_m: float = 0.05
-    tracking: TrackingWeights = field(default_factory=lambda: TrackingWeights(root_planar_velocity=-0.5))
+    rewards: tuple[RewardTerm, ...] = field(default_factory=_with_planar_velocity)
 
     def episode(
         self,

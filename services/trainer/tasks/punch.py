@@ -1,7 +1,9 @@
 """Punch and Step & Punch: the right wrist reaches a target at t_g (paper appendix).
 
-Reward r1 (appendix "Task-specific Rewards"): ``‖p_target − p_wrist‖ ≤ λ`` with λ = 0.05 m,
-counted within ``window_s`` of t_g; a dense kernel ``exp(−d²/σ²)`` in the same window shapes it.
+Reward r1 and success (appendix "Task-specific Rewards"): ``‖p_target − p_wrist‖²₂ ≤ λ`` with
+λ = 0.05 (a squared distance: the wrist within √0.05 ≈ 0.224 m), counted within ``window_s`` of
+t_g; two dense kernels ``exp(−d²/σ²)`` (σ 0.2 m and 0.05 m) in the same window shape it towards the
+target itself. The strict criterion reported beside it reads λ as a distance: d ≤ 0.05 m.
 The target is a non-colliding marker (the prior's template: ``services/prior/tasks/punch.py``).
 Without a task instance (a clip not generated for the task) the interaction point is the
 reference's own: the right wrist where it reaches furthest ahead of the pelvis.
@@ -9,15 +11,22 @@ reference's own: the right wrist where it reaches furthest ahead of the pelvis.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from protos.tasks import SceneObject, TaskInstance
+from services.trainer.mdp.terms import TerminationTerm
 from services.trainer.mdp.view import StepView
 from services.trainer.scene import KEY_BODIES
-from services.trainer.tasks.base import EpisodeTask, TaskConfig, goal_frame_of
+from services.trainer.tasks.base import (
+    DomainRandomization,
+    EpisodeTask,
+    TaskConfig,
+    default_terminations,
+    goal_frame_of,
+)
 
 __all__ = ["PunchTask", "StepPunchTask"]
 
@@ -29,21 +38,33 @@ class PunchTask(TaskConfig):
     """Punch config."""
 
     name: str = "punch"
-    reach_m: float = 0.05
-    """λ of the appendix: success radius around the target, m."""
+    reach_sq_m2: float = 0.05
+    """λ of the appendix: success when the squared wrist-to-target distance is ≤ λ, m²."""
+    strict_reach_m: float = 0.05
+    """The strict criterion reported beside it: the distance itself ≤ this, m."""
     shaping_sigma_m: float = 0.2
-    """σ of the dense reach kernel, m (early in the window the wrist is 0.25–0.8 m from the target:
-    a 0.1 m kernel gave no gradient there)."""
-    shaping_weight: float = 1.0
-    """Weight of the dense kernel relative to the indicator (``task_weight`` scales both)."""
+    """σ of the wide dense reach kernel, m (early in the window the wrist is 0.25–0.8 m away)."""
+    precise_sigma_m: float = 0.05
+    """σ of the narrow kernel that pulls the wrist onto the target, m."""
+    task_weight: float = 5.0
+    """Per second of the window: the reach must outweigh the tracking terms the wrist leaves."""
     target_size_m: float = 0.08
     """Edge of the marker (the prior's template)."""
     hz: float = 50.0
-    termination_end_effectors: tuple[str, ...] = ("left_ankle_roll_link", "right_ankle_roll_link")
-    """Ankles only: a sampled punch swings both arms faster than the G1's PD-driven arms follow
-    (shoulder kp 14 N·m/rad), and on the demo batch 60 of 64 episodes of a partly trained policy
-    ended on a wrist 0.25 m off its reference height within the second before t_g — where the
-    task is scored. The arms are held to the reference by the body-position reward instead."""
+    domain: DomainRandomization = field(default_factory=lambda: DomainRandomization(object_pos_m=0.05))
+    """Targets ±5 cm around each clip's own (the appendix's range is 10 × 30 × 15 cm): the policy
+    generalises between the batch's clips instead of memorising them."""
+    terminations: tuple[TerminationTerm, ...] = field(
+        default_factory=lambda: default_terminations(("left_ankle_roll_link", "right_ankle_roll_link"))
+    )
+    """Ankles only for the end-effector test: a sampled punch swings the arms faster than the
+    G1's PD-driven arms follow, and a wrist-height termination ended 60 of 64 episodes of a partly
+    trained policy in the second before t_g (where the task is scored)."""
+
+    @property
+    def command_object(self) -> str | None:
+        """The target marker."""
+        return "target"
 
     def objects(self) -> tuple[SceneObject, ...]:
         """The target marker (mocap, no collisions)."""
@@ -82,16 +103,22 @@ class PunchTask(TaskConfig):
         return torch.linalg.norm(v.key_pos[:, _WRIST] - v.target_pos, dim=-1)
 
     def task_reward(self, v: StepView) -> torch.Tensor:
-        """Indicator ``d ≤ λ`` plus the dense kernel, inside the window around t_g."""
+        """Indicator ``d² ≤ λ`` plus the two dense kernels, inside the window around t_g."""
         d = self._distance(v)
-        r = (d <= self.reach_m).to(d.dtype) + self.shaping_weight * torch.exp(
-            -(d**2) / self.shaping_sigma_m**2
+        r = (
+            (d**2 <= self.reach_sq_m2).to(d.dtype)
+            + torch.exp(-(d**2) / self.shaping_sigma_m**2)
+            + torch.exp(-(d**2) / self.precise_sigma_m**2)
         )
         return r * self.in_window(v).to(d.dtype)
 
     def success(self, v: StepView) -> torch.Tensor:
-        """The wrist is within λ of the target inside the window."""
-        return (self._distance(v) <= self.reach_m) & self.in_window(v)
+        """The paper's test: ``‖p_target − p_wrist‖²₂ ≤ λ`` inside the window."""
+        return (self._distance(v) ** 2 <= self.reach_sq_m2) & self.in_window(v)
+
+    def success_strict(self, v: StepView) -> torch.Tensor:
+        """The strict test: the wrist within ``strict_reach_m`` of the target inside the window."""
+        return (self._distance(v) <= self.strict_reach_m) & self.in_window(v)
 
     def control_error(self, v: StepView) -> torch.Tensor:
         """Wrist-to-target distance inside the window (+inf outside it)."""
