@@ -1,10 +1,13 @@
 """A MuJoCo G1 that speaks the robot protocol: ``dreamctl sim-robot --task T``.
 
-The Menagerie G1 (``scene_mjx.xml``) with its position actuators turned into torque motors
-(limits = the MJCF effort limits), so the PD law of the command runs here at the physics rate
-exactly as on the real robot's motor drivers::
+The shared G1 scene of ``services.common.g1_scene`` (the trainer's too: waist roll and pitch
+locked by equality constraints, as on the real robot) with its position actuators turned into
+torque motors (limits = the MJCF effort limits), so the PD law of the command runs here at the
+physics rate exactly as on the real robot's motor drivers::
 
     tau = clip(tau_ff + kp (q* − q) + kd (dq* − dq), −effort, effort)
+
+The locked waist joints' motors have zero gain: their commands move nothing (``tau_est`` 0).
 
 Without a fresh command (none yet, older than ``cmd_timeout_s``, or after an e-stop until the
 gateway acknowledges with a damping command) it holds the damping mode ``tau = −damping_kd·dq``.
@@ -24,7 +27,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from protos.embodiment import JOINT_NAMES, g1, load_spec
+from protos.embodiment import JOINT_NAMES, g1
 from protos.errors import InvalidInput
 from protos.robot import (
     CMD_FLAG_DAMPING,
@@ -33,6 +36,7 @@ from protos.robot import (
     CommandMsg,
     StateMsg,
 )
+from services.common.g1_scene import load_g1_scene_spec, locked_actuators
 from services.common.render import render_gif
 
 __all__ = ["SCENES", "SceneSpec", "SimRobot", "VideoRecorder", "build_model", "register_scene"]
@@ -99,8 +103,7 @@ def build_model(task: str, physics_hz: float, harness: bool = False) -> mujoco.M
         raise InvalidInput("task", f"unknown task {task!r} (known: {', '.join(sorted(SCENES))})")
     if not 100.0 <= physics_hz <= 2000.0:
         raise InvalidInput("physics_hz", f"must be in [100, 2000], got {physics_hz}")
-    spec = load_spec("mjx", scene=True)
-    spec.option.timestep = 1.0 / physics_hz
+    spec = load_g1_scene_spec(1.0 / physics_hz)
     SCENES[task].build(spec)
     if harness:
         pelvis = spec.body("pelvis")
@@ -119,6 +122,7 @@ def build_model(task: str, physics_hz: float, harness: bool = False) -> mujoco.M
         model.actuator_biasprm[act, :] = 0.0
         model.actuator_ctrlrange[act] = (-effort[i], effort[i])
         model.actuator_ctrllimited[act] = 1
+    model.actuator_gainprm[locked_actuators(model), 0] = 0.0
     return model
 
 
@@ -187,13 +191,14 @@ class SimRobot:
         self.reset()
 
     def reset(self) -> None:
-        """Standing ``knees_bent`` keyframe, no command."""
+        """Standing ``knees_bent`` keyframe with the waist at its lock (0), no command."""
         key = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_KEY, "knees_bent")
         if key >= 0:
             mujoco.mj_resetDataKeyframe(self.model, self.data, key)
         else:  # harness: no free joint, no keyframes
             mujoco.mj_resetData(self.model, self.data)
             self.data.qpos[self._qadr] = g1().default_pos
+        self.data.qpos[self._qadr] = g1().lock_waist(self.data.qpos[self._qadr])
         mujoco.mj_forward(self.model, self.data)
         self._cmd, self.estopped, self.hand_state = None, False, np.zeros(2)
         self._hold_pose = self.data.qpos[:7].copy()

@@ -3,10 +3,13 @@
 Built once per task with ``MjSpec`` (``protos.embodiment.load_spec``), then copied per
 environment so that domain randomisation can edit each copy (friction, masses, centres of mass).
 
+- **Physics**: the shared G1 scene of ``services.common.g1_scene`` (the sim robot's too): its
+  timestep, and waist roll and pitch locked at 0 by active ``joint`` equalities (``lock_eq``).
 - **Actuators**: the MJCF's position actuators become the PD law of ``protos.policy`` at the
   physics rate, ``tau = kp (q* − q) − kd dq`` with the armature-derived gains of
   ``protos.embodiment.g1()``; effort limits stay the joints' ``actuatorfrcrange``. ``ctrl`` is
-  the joint target q*, unclamped (the gateway's safety layer clamps on the robot).
+  the joint target q*, unclamped (the gateway's safety layer clamps on the robot). The locked
+  waist joints' actuators have zero gain: 27 joints are driven.
 - **Objects**: a task's :class:`protos.tasks.SceneObject` boxes. Fixed root objects are mocap
   bodies (their pose is a per-episode input, no recompilation); movable ones have a free joint;
   an articulated one (the drawer) a slide joint under its parent.
@@ -14,6 +17,8 @@ environment so that domain randomisation can edit each copy (friction, masses, c
   the rewards (one physics step stale, as MuJoCo evaluates sensors before integrating).
 - **Hands**: one inactive weld per (hand, graspable object); the env activates it when a closed
   hand is near the object (``eq_active`` is a rollout input, its relative pose a model field).
+  A rollout's ``eq_active`` input covers every equality: it must keep the waist locks on
+  (``model.eq_active0`` is 1 for the locks, 0 for the welds).
 """
 
 from __future__ import annotations
@@ -24,8 +29,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from protos.embodiment import JOINT_NAMES, g1, load_spec
+from protos.embodiment import JOINT_NAMES, g1
 from protos.tasks import SceneObject
+from services.common.g1_scene import PHYSICS_DT, load_g1_scene_spec, lock_equalities, locked_actuators
 
 __all__ = [
     "FEET",
@@ -76,6 +82,7 @@ class SceneModel:
         slide_qpos_of: Object name → qpos address of its slide joint (articulated objects).
         weld_of: (hand index, object name) → equality id.
         object_body_of: Object name → body id.
+        lock_eq: (2,) equality ids of the waist locks (active in ``eq_active0``; keep them on).
     """
 
     model: mujoco.MjModel
@@ -91,6 +98,7 @@ class SceneModel:
     slide_qpos_of: dict[str, int]
     weld_of: dict[tuple[int, str], int]
     object_body_of: dict[str, int]
+    lock_eq: np.ndarray
 
 
 def _add_object(spec: mujoco.MjSpec, obj: SceneObject) -> None:
@@ -136,10 +144,9 @@ def _strip_visuals(spec: mujoco.MjSpec) -> None:
         spec.delete(texture)
 
 
-def build_scene_model(objects: Sequence[SceneObject], physics_dt: float) -> SceneModel:
+def build_scene_model(objects: Sequence[SceneObject], physics_dt: float = PHYSICS_DT) -> SceneModel:
     """Compile the G1 with ``objects`` at timestep ``physics_dt`` (module doc for what is added)."""
-    spec = load_spec("mjx", scene=True)
-    spec.option.timestep = physics_dt
+    spec = load_g1_scene_spec(physics_dt)
     for key in list(spec.keys):  # keyframes would not match the added object joints
         spec.delete(key)
     _strip_visuals(spec)
@@ -186,6 +193,9 @@ def build_scene_model(objects: Sequence[SceneObject], physics_dt: float) -> Scen
     model.actuator_biasprm[act, 1] = -robot.kp
     model.actuator_biasprm[act, 2] = -robot.kd
     model.actuator_ctrllimited[act] = 0
+    locked = locked_actuators(model)
+    model.actuator_gainprm[locked, :] = 0.0
+    model.actuator_biasprm[locked, :] = 0.0
     jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in JOINT_NAMES]
 
     def sensor(name: str) -> np.ndarray:
@@ -214,4 +224,5 @@ def build_scene_model(objects: Sequence[SceneObject], physics_dt: float) -> Scen
             for n in graspable
         },
         object_body_of=body_id,
+        lock_eq=lock_equalities(model),
     )

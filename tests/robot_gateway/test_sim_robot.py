@@ -1,9 +1,10 @@
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 
-from protos.embodiment import g1
+from protos.embodiment import JOINT_NAMES, LOCKED_WAIST_JOINTS, g1
 from protos.errors import InvalidInput
 from protos.robot import STATE_FLAG_DAMPING, STATE_FLAG_OBJECT_VALID, CommandMsg
 from services.robot_gateway.safety import damping_command
@@ -103,3 +104,28 @@ def test_hold_keeps_the_pelvis_until_hold_s_after_the_first_command_then_lets_go
     assert np.abs(sim.data.qpos[:3] - start).max() > 1e-3
     with pytest.raises(InvalidInput, match="hold_s"):
         SimRobot("none", harness=True, hold_s=1.0)
+
+
+@pytest.mark.parametrize("sides", [("right",), ("left", "right")])
+def test_locked_waist_holds_the_torso_when_the_arms_swing_forward(sides: tuple[str, ...]) -> None:
+    sim = SimRobot("none", harness=True)
+    robot = g1()
+    target = robot.lock_waist(robot.default_pos)
+    for side in sides:
+        target[JOINT_NAMES.index(f"{side}_shoulder_pitch_joint")] = -1.4
+        target[JOINT_NAMES.index(f"{side}_elbow_joint")] = 0.0
+    cmd = CommandMsg(q=target, kp=robot.kp, kd=robot.kd)
+    m, d = sim.model, sim.data
+    pelvis, torso = (mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in ("pelvis", "torso_link"))
+    locked = [JOINT_NAMES.index(n) for n in LOCKED_WAIST_JOINTS]
+    worst_q, worst_tilt = 0.0, 0.0
+    for i in range(round(1.5 / sim.dt)):
+        now = round(i * sim.dt * 1e9)
+        sim.apply(cmd, rx_ns=now)
+        sim.step(now_ns=now)
+        z_p, z_t = d.xmat[pelvis].reshape(3, 3)[:, 2], d.xmat[torso].reshape(3, 3)[:, 2]
+        worst_tilt = max(worst_tilt, float(np.arccos(np.clip(z_p @ z_t, -1.0, 1.0))))
+        worst_q = max(worst_q, float(np.abs(sim.q[locked]).max()))
+    assert sim.q[JOINT_NAMES.index("right_shoulder_pitch_joint")] < -0.9  # up (sagging ~0.3 rad)
+    assert worst_q < 0.02 and worst_tilt < 0.02  # issue 16: locked, not a 0.1 rad spring
+    np.testing.assert_array_equal(sim.state(1).tau_est[locked], 0.0)  # the lock, not a motor

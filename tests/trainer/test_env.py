@@ -7,7 +7,7 @@ import pytest
 import torch
 from rsl_rl.env import VecEnv
 
-from protos.embodiment import g1
+from protos.embodiment import DOF27_JOINT_INDICES, g1
 from protos.errors import InvalidInput
 from protos.robot import StateMsg
 from services.robot_gateway.observations import ObservationBuilder
@@ -101,9 +101,12 @@ def test_closed_hand_near_object_attaches_and_open_releases(bank: ReferenceBank)
 def test_pd_gains_are_the_embodiments(bank: ReferenceBank) -> None:
     env = G1TrackingEnv(make_task("none"), bank, 1, EnvConfig())
     try:
-        m = env.scene.model
-        np.testing.assert_allclose(m.actuator_gainprm[env.scene.actuator, 0], g1().kp)
-        np.testing.assert_allclose(-m.actuator_biasprm[env.scene.actuator, 2], g1().kd)
+        m, driven = env.scene.model, list(DOF27_JOINT_INDICES)
+        act = env.scene.actuator
+        np.testing.assert_allclose(m.actuator_gainprm[act[driven], 0], g1().kp[driven])
+        np.testing.assert_allclose(-m.actuator_biasprm[act[driven], 2], g1().kd[driven])
+        locked = np.setdiff1d(np.arange(len(act)), driven)  # the waist lock holds these
+        np.testing.assert_array_equal(m.actuator_gainprm[act[locked], 0], 0.0)
         assert env.env_cfg.decimation == 4
     finally:
         env.close()
