@@ -12,21 +12,27 @@ joints, contact friction and the mass properties of resized boxes.
   A ``mujoco.rollout`` control vector with ``mjSTATE_EQ_ACTIVE`` overwrites every equality's
   activation each step: it must carry ``model.eq_active0`` for the lock equalities
   (:func:`lock_equalities` lists their ids).
+
+MuJoCo is imported inside the functions (as in ``protos.embodiment``), so the CLI reads
+:data:`PHYSICS_HZ` without loading it.
 """
 
 from __future__ import annotations
 
-import mujoco
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from protos.embodiment import JOINT_NAMES, LOCKED_WAIST_JOINTS, load_spec
+from protos.embodiment import LOCKED_WAIST_JOINTS, load_spec
+
+if TYPE_CHECKING:  # pragma: no cover
+    import mujoco
 
 __all__ = [
     "LOCK_SOLIMP",
     "LOCK_SOLREF",
     "PHYSICS_DT",
     "PHYSICS_HZ",
-    "actuators",
     "load_g1_scene_spec",
     "lock_equalities",
     "locked_actuators",
@@ -56,6 +62,8 @@ def load_g1_scene_spec(timestep: float = PHYSICS_DT) -> mujoco.MjSpec:
         An editable spec: the extra URDF frames as sites (``protos.embodiment.load_spec``), the
         timestep set, and one active ``joint`` equality ``lock_<joint>`` per locked waist joint.
     """
+    import mujoco
+
     spec = load_spec("mjx", scene=True)
     spec.option.timestep = timestep
     for name in LOCKED_WAIST_JOINTS:
@@ -78,6 +86,8 @@ def lock_equalities(model: mujoco.MjModel) -> np.ndarray:
     Raises:
         ValueError: The model has no lock equality for one of the locked joints.
     """
+    import mujoco
+
     ids = [
         mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_EQUALITY, f"{LOCK_PREFIX}{n}")
         for n in LOCKED_WAIST_JOINTS
@@ -89,9 +99,6 @@ def lock_equalities(model: mujoco.MjModel) -> np.ndarray:
 
 def locked_actuators(model: mujoco.MjModel) -> np.ndarray:
     """Actuator ids of the locked waist joints (to be given zero gain: no command drives them)."""
+    import mujoco
+
     return np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in LOCKED_WAIST_JOINTS])
-
-
-def actuators(model: mujoco.MjModel) -> np.ndarray:
-    """(29,) actuator ids of ``JOINT_NAMES`` (``ctrl`` order)."""
-    return np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in JOINT_NAMES])

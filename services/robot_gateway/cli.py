@@ -14,6 +14,7 @@ from typing import Any
 
 from protos.errors import InvalidInput
 from services.common.cli_groups import subgroup
+from services.common.g1_scene import PHYSICS_HZ
 
 __all__ = ["register"]
 
@@ -54,8 +55,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim = sub.add_parser("sim-robot", help="MuJoCo G1 speaking the robot protocol over Zenoh")
     _zenoh_args(sim)
     sim.add_argument("--task", default="none", help="task scene (none, punch, ...)")
-    sim.add_argument("--physics-hz", type=float, default=500.0, help="physics/PD rate, Hz")
-    sim.add_argument("--state-hz", type=float, default=500.0, help="state rate, Hz (divides physics-hz)")
+    sim.add_argument(
+        "--physics-hz",
+        type=float,
+        default=PHYSICS_HZ,
+        help=f"physics/PD rate, Hz (default {PHYSICS_HZ:g}: the trainer's)",
+    )
+    sim.add_argument(
+        "--state-hz",
+        type=float,
+        default=PHYSICS_HZ,
+        help=f"state rate, Hz (divides physics-hz; default {PHYSICS_HZ:g})",
+    )
     sim.add_argument("--harness", action="store_true", help="fix the pelvis in the world (gantry)")
     sim.add_argument(
         "--hold-s",

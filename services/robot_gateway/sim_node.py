@@ -25,6 +25,7 @@ import zenoh
 
 from protos.errors import InvalidInput
 from protos.robot import MessageDecoder, RobotKeys, decode_command, decode_estop, encode_state
+from services.common.g1_scene import PHYSICS_HZ
 from services.robot_gateway.scheduler import DeadlineScheduler, percentile_ms
 from services.robot_gateway.sim_robot import SimRobot, VideoRecorder
 from services.robot_gateway.zenoh_io import STATE_QOS, subscribe_bytes
@@ -43,7 +44,7 @@ class SimNodeConfig:
     Attributes:
         robot_id: Keys ``dreamctl/robot/{robot_id}/*``.
         task: Scene (``sim_robot.SCENES``).
-        physics_hz: Physics and PD rate, Hz (DESIGN.md: 200–500 Hz).
+        physics_hz: Physics and PD rate, Hz (default: the trainer's, ``g1_scene.PHYSICS_HZ``).
         state_hz: State publication rate, Hz; must divide ``physics_hz``.
         damping_kd: kd of the robot's damping mode.
         cmd_timeout_s: Commands older than this are ignored (damping).
@@ -57,8 +58,8 @@ class SimNodeConfig:
 
     robot_id: str = "g1"
     task: str = "none"
-    physics_hz: float = 500.0
-    state_hz: float = 500.0
+    physics_hz: float = PHYSICS_HZ
+    state_hz: float = PHYSICS_HZ
     damping_kd: float = 8.0
     cmd_timeout_s: float = 0.1
     harness: bool = False

@@ -1,9 +1,10 @@
 """A MuJoCo G1 that speaks the robot protocol: ``dreamctl sim-robot --task T``.
 
-The shared G1 scene of ``services.common.g1_scene`` (the trainer's too: waist roll and pitch
-locked by equality constraints, as on the real robot) with its position actuators turned into
-torque motors (limits = the MJCF effort limits), so the PD law of the command runs here at the
-physics rate exactly as on the real robot's motor drivers::
+The shared G1 scene of ``services.common.g1_scene`` (the trainer's too: by default the same
+200 Hz physics, and waist roll and pitch locked by equality constraints, as on the real robot)
+with its position actuators turned into torque motors (limits = the MJCF effort limits), so the
+PD law of the command runs here at the physics rate exactly as on the real robot's motor
+drivers::
 
     tau = clip(tau_ff + kp (q* − q) + kd (dq* − dq), −effort, effort)
 
@@ -36,7 +37,7 @@ from protos.robot import (
     CommandMsg,
     StateMsg,
 )
-from services.common.g1_scene import load_g1_scene_spec, locked_actuators
+from services.common.g1_scene import PHYSICS_HZ, load_g1_scene_spec, locked_actuators
 from services.common.render import render_gif
 
 __all__ = ["SCENES", "SceneSpec", "SimRobot", "VideoRecorder", "build_model", "register_scene"]
@@ -89,7 +90,7 @@ register_scene(SceneSpec("none", _no_objects))
 register_scene(SceneSpec("punch", _punch_target, object_body="target"))
 
 
-def build_model(task: str, physics_hz: float, harness: bool = False) -> mujoco.MjModel:
+def build_model(task: str, physics_hz: float = PHYSICS_HZ, harness: bool = False) -> mujoco.MjModel:
     """Compile the G1 in ``task``'s scene with torque motors and timestep ``1 / physics_hz``.
 
     ``harness`` fixes the pelvis in the world at :data:`HARNESS_HEIGHT` (feet off the floor), like
@@ -140,7 +141,7 @@ class SimRobot:
     def __init__(
         self,
         task: str = "none",
-        physics_hz: float = 500.0,
+        physics_hz: float = PHYSICS_HZ,
         damping_kd: float = 8.0,
         cmd_timeout_s: float = 0.1,
         hand_time_constant_s: float = 0.1,
@@ -151,7 +152,7 @@ class SimRobot:
 
         Args:
             task: Scene name in :data:`SCENES`.
-            physics_hz: Physics (and PD) rate, Hz.
+            physics_hz: Physics (and PD) rate, Hz; the trainer's by default (``PHYSICS_HZ``).
             damping_kd: kd of the robot's own damping mode (unitree_rl_gym: 8).
             cmd_timeout_s: A command older than this no longer drives the motors.
             hand_time_constant_s: Lag of the (unactuated) hands behind their command.

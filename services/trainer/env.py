@@ -31,6 +31,7 @@ from protos.observations import ObsSources, build_observation
 from protos.policy import CONTROL_HZ, DEFAULT_OBSERVATION, OBSERVATION_TERMS, ActionOffset, ObsTerm
 from protos.reference_motion import ReferenceMotion, ReferenceWindow, offsets_in_frames
 from protos.rotations import quat_mul_np, quat_to_mat_np
+from services.common.g1_scene import PHYSICS_DT
 from services.trainer.mdp import rewards as rw
 from services.trainer.mdp import terminations as tm
 from services.trainer.mdp.view import StepView
@@ -59,8 +60,8 @@ def policy_observation_terms() -> list[ObsTerm]:
 class EnvConfig:
     """Simulation settings."""
 
-    physics_dt: float = 0.005
-    """Physics (and PD) step, s: 200 Hz (DESIGN.md: 200–500 Hz; mjlab's G1 uses 0.005)."""
+    physics_dt: float = PHYSICS_DT
+    """Physics (and PD) step, s: ``g1_scene.PHYSICS_DT`` (200 Hz), the sim robot's too."""
     control_hz: float = CONTROL_HZ
     """Policy rate, Hz (paper §III-C: 50)."""
     action_scale: float | None = None
