@@ -31,7 +31,7 @@ from protos.observations import ObsSources, build_observation
 from protos.policy import CONTROL_HZ, DEFAULT_OBSERVATION, OBSERVATION_TERMS, ActionOffset, ObsTerm
 from protos.reference_motion import ReferenceMotion, ReferenceWindow, offsets_in_frames
 from protos.rotations import quat_mul_np, quat_to_mat_np
-from services.common.g1_scene import PHYSICS_DT
+from services.common.g1_scene import PHYSICS_DT, scale_friction, set_box
 from services.trainer.mdp import rewards as rw
 from services.trainer.mdp import terminations as tm
 from services.trainer.mdp.view import StepView
@@ -526,20 +526,27 @@ class G1TrackingEnv(VecEnv):
         self.push_timer[ids] = self.rng.uniform(lo, hi, k)
 
     def _set_sizes(self, i: int, sizes: dict[str, np.ndarray]) -> None:
-        """Give env ``i``'s object boxes this episode's extents (nominal for the others)."""
+        """Give env ``i``'s object boxes this episode's extents (nominal for the others).
+
+        Mass and inertia follow the size (``g1_scene.set_box``: a movable object keeps its
+        configured mass, the others density × volume), then ``mj_setConst`` refreshes what
+        derives from them (before any weld of the episode sets its pose).
+        """
         m, base = self.models[i], self.scene.model
+        changed = False
         for name, body in self.scene.object_body_of.items():
             g = int(base.body_geomadr[body])
             half = sizes[name] / 2.0 if name in sizes else base.geom_size[g]
             if np.array_equal(m.geom_size[g], half):
                 continue
-            m.geom_size[g] = half
-            m.geom_rbound[g] = float(np.linalg.norm(half))
-            m.geom_aabb[g, 3:] = half
+            set_box(m, g, half, self.scene.object_mass_of[name])
+            changed = True
+        if changed:
+            mujoco.mj_setConst(m, self._scratch)
 
     def _randomize_model(self, i: int) -> None:
         dr, m = self.task.domain, self.models[i]
-        m.geom_friction[:, 0] = self._base_friction * self.rng.uniform(*dr.friction)
+        scale_friction(m, self.scene.model, self.rng.uniform(*dr.friction))  # geoms and contact pairs
         m.body_mass[self._mass_bodies] = self._base_mass[self._mass_bodies] * self.rng.uniform(
             *dr.mass_scale, 2
         )

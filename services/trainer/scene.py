@@ -37,6 +37,7 @@ __all__ = [
     "FEET",
     "HANDS",
     "KEY_BODIES",
+    "MOVABLE_OBJECT_MASS_KG",
     "SceneModel",
     "build_scene_model",
 ]
@@ -62,6 +63,10 @@ FEET: tuple[str, ...] = ("left_ankle_roll_link", "right_ankle_roll_link")
 HANDS: tuple[str, ...] = ("left_rubber_hand", "right_rubber_hand")
 """Hand sites (attachment distance, wrist task rewards), left then right."""
 _HAND_BODIES = ("left_wrist_yaw_link", "right_wrist_yaw_link")
+MOVABLE_OBJECT_MASS_KG = 0.3
+"""Mass of every movable object (cube, box), kg, whatever its size: a light object the G1's
+hands lift (the prior's task instances give sizes, not masses). Fixed and articulated objects
+get MuJoCo's default density (``g1_scene.DEFAULT_DENSITY``)."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +87,7 @@ class SceneModel:
         slide_qpos_of: Object name → qpos address of its slide joint (articulated objects).
         weld_of: (hand index, object name) → equality id.
         object_body_of: Object name → body id.
+        object_mass_of: Object name → its configured mass, kg (None: density × volume).
         lock_eq: (2,) equality ids of the waist locks (active in ``eq_active0``; keep them on).
     """
 
@@ -98,6 +104,7 @@ class SceneModel:
     slide_qpos_of: dict[str, int]
     weld_of: dict[tuple[int, str], int]
     object_body_of: dict[str, int]
+    object_mass_of: dict[str, float | None]
     lock_eq: np.ndarray
 
 
@@ -126,7 +133,7 @@ def _add_object(spec: mujoco.MjSpec, obj: SceneObject) -> None:
         rgba=[0.8, 0.5, 0.2, 1.0] if obj.collides else [1.0, 0.2, 0.2, 0.5],
     )
     if obj.movable:
-        geom.mass = 0.3
+        geom.mass = MOVABLE_OBJECT_MASS_KG
     if not obj.collides:
         geom.contype, geom.conaffinity = 0, 0
 
@@ -224,5 +231,6 @@ def build_scene_model(objects: Sequence[SceneObject], physics_dt: float = PHYSIC
             for n in graspable
         },
         object_body_of=body_id,
+        object_mass_of={o.name: MOVABLE_OBJECT_MASS_KG if o.movable else None for o in objects},
         lock_eq=lock_equalities(model),
     )

@@ -43,7 +43,7 @@ class DomainRandomization:
     """Per-episode randomisation ranges (mjlab/BeyondMimic-style magnitudes)."""
 
     friction: tuple[float, float] = (0.5, 1.25)
-    """Scale of every geom's sliding friction."""
+    """Scale of every geom's and contact pair's sliding friction (``g1_scene.scale_friction``)."""
     mass_scale: tuple[float, float] = (0.9, 1.1)
     """Scale of the pelvis and torso masses."""
     com_offset_m: float = 0.025
