@@ -46,6 +46,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument(
+        "--time-limit-min",
+        type=float,
+        default=None,
+        help="wall-clock budget, min: stop after the iteration that exceeds it, save and export",
+    )
+    tr.add_argument(
         "--mode",
         choices=("autonomous", "tracking"),
         default="autonomous",
@@ -148,7 +154,20 @@ def _train(args: argparse.Namespace) -> int:
             "iteration %d  env steps %d  reward %.3f  success %s", p.iteration, p.env_steps, p.mean_reward, ok
         )
 
-    runner = train(task, bank, args.out, iterations, num_envs, env_cfg, runner_cfg, on_progress=report)
+    if args.time_limit_min is not None and not args.time_limit_min > 0:
+        raise InvalidInput("time_limit_min", f"must be > 0, got {args.time_limit_min}")
+    limit = None if args.time_limit_min is None else 60.0 * args.time_limit_min
+    runner = train(
+        task,
+        bank,
+        args.out,
+        iterations,
+        num_envs,
+        env_cfg,
+        runner_cfg,
+        on_progress=report,
+        time_limit_s=limit,
+    )
     meta = {"iterations": iterations, "num_envs": num_envs, "references": str(args.references)}
     paths = export_policy(
         runner.alg.get_policy(),

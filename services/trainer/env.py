@@ -45,6 +45,7 @@ from protos.observations import ObsSources, build_observation
 from protos.policy import CONTROL_HZ, DEFAULT_OBSERVATION, OBSERVATION_TERMS, ActionOffset, ObsTerm
 from protos.reference_motion import ReferenceMotion, ReferenceWindow, offsets_in_frames
 from protos.rotations import quat_mul_np, quat_to_mat_np
+from services.common.g1_scene import PHYSICS_DT, scale_friction, set_box
 from services.trainer.mdp.view import StepView
 from services.trainer.references import AdaptivePhaseSampler, ReferenceBank
 from services.trainer.scene import build_scene_model
@@ -85,8 +86,8 @@ def policy_observation_terms(
 class EnvConfig:
     """Simulation settings."""
 
-    physics_dt: float = 0.005
-    """Physics (and PD) step, s: 200 Hz (DESIGN.md: 200–500 Hz; mjlab's G1 uses 0.005)."""
+    physics_dt: float = PHYSICS_DT
+    """Physics (and PD) step, s: ``g1_scene.PHYSICS_DT`` (200 Hz), the sim robot's too."""
     control_hz: float = CONTROL_HZ
     """Policy rate, Hz (paper §III-C: 50)."""
     action_scale: float | None = None
@@ -521,12 +522,14 @@ class G1TrackingEnv(VecEnv):
         jp = b.joint_pos[idx] + (
             self.rng.uniform(-1, 1, (k, NUM_JOINTS)) * dr.init_joint_pos if noise else 0.0
         )
-        qpos[:, self.scene.qpos_adr] = np.clip(jp, self.robot.pos_lower, self.robot.pos_upper)
+        # the waist roll/pitch are locked (equalities at 0, as on the robot): start there too
+        jp = self.robot.lock_waist(np.clip(jp, self.robot.pos_lower, self.robot.pos_upper))
+        qpos[:, self.scene.qpos_adr] = jp
         if noise:
             qpos[:, :2] += self.rng.uniform(-1, 1, (k, 2)) * dr.init_root_pos_m
         qvel[:, :3] = b.root_lin_vel_w[idx]
         qvel[:, 3:6] = b.root_ang_vel_b[idx]
-        qvel[:, self.scene.qvel_adr] = b.joint_vel[idx]
+        qvel[:, self.scene.qvel_adr] = self.robot.lock_waist(b.joint_vel[idx])
         self.control[ids, self._eq0 : self._eq0 + self.scene.model.neq] = self._eq_active0
         self.attached[ids] = -1
         for j, i in enumerate(ids):
@@ -568,20 +571,27 @@ class G1TrackingEnv(VecEnv):
         self.push_timer[ids] = self.rng.uniform(push_lo, push_hi, k)
 
     def _set_sizes(self, i: int, sizes: dict[str, np.ndarray]) -> None:
-        """Give env ``i``'s object boxes this episode's extents (nominal for the others)."""
+        """Give env ``i``'s object boxes this episode's extents (nominal for the others).
+
+        Mass and inertia follow the size (``g1_scene.set_box``: a movable object keeps its
+        configured mass, the others density × volume), then ``mj_setConst`` refreshes what
+        derives from them (before any weld of the episode sets its pose).
+        """
         m, base = self.models[i], self.scene.model
+        changed = False
         for name, body in self.scene.object_body_of.items():
             g = int(base.body_geomadr[body])
             half = sizes[name] / 2.0 if name in sizes else base.geom_size[g]
             if np.array_equal(m.geom_size[g], half):
                 continue
-            m.geom_size[g] = half
-            m.geom_rbound[g] = float(np.linalg.norm(half))
-            m.geom_aabb[g, 3:] = half
+            set_box(m, g, half, self.scene.object_mass_of[name])
+            changed = True
+        if changed:
+            mujoco.mj_setConst(m, self._scratch)
 
     def _randomize_model(self, i: int) -> None:
         dr, m = self.task.domain, self.models[i]
-        m.geom_friction[:, 0] = self._base_friction * self.rng.uniform(*dr.friction)
+        scale_friction(m, self.scene.model, self.rng.uniform(*dr.friction))  # geoms and contact pairs
         m.body_mass[self._mass_bodies] = self._base_mass[self._mass_bodies] * self.rng.uniform(
             *dr.mass_scale, 2
         )

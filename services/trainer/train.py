@@ -63,7 +63,10 @@ class ActorCriticConfig:
     actor_hidden_dims: tuple[int, ...] = (512, 256, 128)
     critic_hidden_dims: tuple[int, ...] = (512, 256, 128)
     activation: str = "elu"
-    init_noise_std: float = 1.0
+    init_noise_std: float = 0.5
+    """Initial action std. mjlab uses 1.0 with thousands of GPU environments; measured here (Punch,
+    128 envs): at 1.0 the random policy's action-rate cost (−0.11 per step) outweighs all tracking
+    terms together (+0.06) and every episode falls within 0.6 s, so a CPU budget starts at 0.5."""
     obs_normalization: bool = True
 
 
@@ -137,6 +140,10 @@ class TrainCancelled(Exception):
     """Raised by a progress callback to stop training (the checkpoint of the iteration is kept)."""
 
 
+class _TimeUp(Exception):
+    """The run's wall-clock budget is spent (internal: :func:`train` saves and returns)."""
+
+
 def latest_checkpoint(run_dir: Path) -> Path | None:
     """The newest ``model_<it>.pt`` in ``run_dir`` (None when there is none)."""
     best: tuple[int, Path] | None = None
@@ -156,6 +163,7 @@ def train(
     env_cfg: EnvConfig | None = None,
     runner_cfg: RunnerConfig | None = None,
     on_progress: Callable[[Progress], None] | None = None,
+    time_limit_s: float | None = None,
 ) -> Any:
     """Train (or resume) until ``iterations`` iterations are done; returns the ``OnPolicyRunner``.
 
@@ -168,6 +176,8 @@ def train(
         env_cfg: Simulation settings.
         runner_cfg: PPO / runner settings.
         on_progress: Called after every iteration; may raise :class:`TrainCancelled`.
+        time_limit_s: Wall-clock budget of this call, s: after the iteration that exceeds it the
+            run saves a checkpoint and returns as if done (resume it with more ``iterations``).
 
     Raises:
         InvalidInput: Non-positive ``iterations`` or ``num_envs``.
@@ -193,7 +203,8 @@ def train(
         resumed_steps = int(kept[-1]["env_steps"]) if kept else 0
         logger.info("resumed %s at iteration %d", ckpt, runner.current_learning_iteration)
     per_iteration = runner_cfg.num_steps_per_env * num_envs
-    state = {"steps": resumed_steps, "t": time.perf_counter(), "reward": 0.0, "n": 0}
+    started = time.perf_counter()
+    state = {"steps": resumed_steps, "t": started, "reward": 0.0, "n": 0}
     original_log = runner.logger.log
     original_step = runner.logger.process_env_step
 
@@ -228,6 +239,8 @@ def train(
             )
         if on_progress is not None:
             on_progress(progress)
+        if time_limit_s is not None and now - started >= time_limit_s:
+            raise _TimeUp
 
     runner.logger.log = log  # type: ignore[method-assign]
     runner.logger.process_env_step = process_env_step  # type: ignore[method-assign]
@@ -239,6 +252,9 @@ def train(
         if runner.logger.writer is not None:
             runner.save(str(run_dir / f"model_{runner.current_learning_iteration}.pt"))
         raise
+    except _TimeUp:
+        runner.save(str(run_dir / f"model_{runner.current_learning_iteration}.pt"))
+        logger.info("time limit reached after iteration %d", runner.current_learning_iteration)
     finally:
         env.close()
     return runner

@@ -8,8 +8,8 @@ checkpoint, and yields a policy that downloads as a zip the gateway loads.
 from __future__ import annotations
 
 import io
-import math
 import json
+import math
 import os
 import shutil
 import signal
