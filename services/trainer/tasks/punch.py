@@ -51,9 +51,10 @@ class PunchTask(TaskConfig):
     target_size_m: float = 0.08
     """Edge of the marker (the prior's template)."""
     hz: float = 50.0
-    domain: DomainRandomization = field(default_factory=lambda: DomainRandomization(object_pos_m=0.05))
-    """Targets ±5 cm around each clip's own (the appendix's range is 10 × 30 × 15 cm): the policy
-    generalises between the batch's clips instead of memorising them."""
+    domain: DomainRandomization = field(default_factory=lambda: DomainRandomization(object_pos_m=0.07))
+    """Targets ±7 cm around each clip's own: the policy generalises between the batch's clips
+    instead of memorising them, and a 16-clip demo batch (targets x 0.45–0.54, y −0.13–0.06,
+    z 0.95–1.08 m) then covers the appendix's whole range (x 0.45–0.55, y −0.2–0.1, z 0.95–1.1)."""
     terminations: tuple[TerminationTerm, ...] = field(
         default_factory=lambda: default_terminations(("left_ankle_roll_link", "right_ankle_roll_link"))
     )
