@@ -33,6 +33,7 @@ from protos.metrics import (
 from protos.rotations import quat_to_mat_np, rotation_angle_np
 from protos.tasks import FilterSpec, TaskInstance
 from protos.trajectory import RobotTrajectory
+from services.prior.dynamics import DynamicsParams, analyse
 from services.prior.tasks.geometry import frame_poses_np, has_frame, sole_points
 
 __all__ = [
@@ -319,11 +320,23 @@ def _joint_velocity(ctx: FilterContext, p: CountParams) -> FilterVerdict:
     )
 
 
+def _dynamics(ctx: FilterContext, p: DynamicsParams) -> FilterVerdict:
+    report = analyse(ctx.trajectory, p)
+    worst = report.worst_frame
+    where = (
+        "no frame has a centre of pressure"
+        if worst is None
+        else f"least inside {report.support_distance[worst]:+.3f} m at frame {worst}"
+    )
+    what = f"share of frames with the CoP {p.margin_m:g} m inside the support polygon ({where})"
+    return _verdict("dynamics", report.share, p.min_share, report.share >= p.min_share, what, ">=")
+
+
 @dataclass(frozen=True)
 class FilterDef:
     """A registered filter: its parameter model and its check."""
 
-    params: type[_Params]
+    params: type[BaseModel]
     """Pydantic model of the parameters (defaults documented on its fields)."""
     check: Callable[[FilterContext, Any], FilterVerdict]
     """The check, ``(context, params) -> verdict``."""
@@ -345,6 +358,9 @@ FILTERS: dict[str, FilterDef] = {
     "wrist_orientation": FilterDef(OrientationParams, _wrist_orientation, "angle to the grasp orientation"),
     "joint_limits": FilterDef(CountParams, _joint_limits, "joint position limit violations"),
     "joint_velocity": FilterDef(CountParams, _joint_velocity, "joint speed limit violations"),
+    "dynamics": FilterDef(
+        DynamicsParams, _dynamics, "share of frames whose inverse-dynamics CoP is inside the support polygon"
+    ),
 }
 """Every filter by name (docs/tasks.md has the table)."""
 
@@ -378,7 +394,7 @@ class Filter:
         return cls(spec.name, spec.params)
 
     @property
-    def resolved(self) -> _Params:
+    def resolved(self) -> BaseModel:
         """The full parameters (defaults filled in)."""
         return self._resolved  # type: ignore[attr-defined,no-any-return]
 
