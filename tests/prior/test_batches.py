@@ -126,12 +126,29 @@ def test_template_filters_and_budget(client: TestClient) -> None:
     assert set(s["rejections"]) <= {"target_error", "root_height", "foot_slip", "foot_stability"}
 
 
+def test_the_dynamics_filter_is_counted_in_the_batch_status(client: TestClient) -> None:
+    dyn = {"name": "dynamics", "params": {"min_share": 0.9}}
+    body = {"task": "drawer_open", "count": 2, "num_frames": 48, "round_size": 2, "max_samples": 2}
+    bid = client.post("/v1/batches", json=body | {"filters": [*LOOSE, dyn]}).json()["id"]
+    _drain(client)
+    s = client.get(f"/v1/batches/{bid}").json()
+    assert s["status"] == "succeeded" and s["sampled"] == 2
+    m = s["measured"]["dynamics"]
+    assert m["n"] == 2 and 0.0 <= m["min"] <= m["median"] <= m["max"] <= 1.0
+    assert (s["rejections"].get("dynamics", 0) > 0) == (m["min"] < 0.9)
+    assert (s["rejections"].get("dynamics", 0) == 2) == (m["max"] < 0.9)
+
+
 BAD = [
     ({"task": "juggle", "count": 1}, "body.task"),
     ({"task": "punch", "count": 0}, "body.count"),
     ({"task": "punch", "count": 1, "num_frames": 50}, "body.num_frames"),
     ({"task": "punch", "count": 1, "model": "nope"}, "body.model"),
     ({"task": "punch", "count": 1, "filters": [{"name": "vibes"}]}, "body.filters.0.name"),
+    (
+        {"task": "punch", "count": 1, "filters": [{"name": "dynamics", "params": {"margin_m": -1}}]},
+        "body.filters.0.params.margin_m",
+    ),
     ({"task": "punch", "count": 1, "guidance": "slow"}, "body.guidance"),
 ]
 
