@@ -46,6 +46,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument(
+        "--root-cutoff-hz",
+        type=float,
+        default=None,
+        help="low-pass of the references' root, Hz (default: the joints' 8 Hz)",
+    )
+    tr.add_argument(
+        "--init-noise-std", type=float, default=None, help="initial action std (default: RunnerConfig's)"
+    )
+    tr.add_argument(
         "--time-limit-min",
         type=float,
         default=None,
@@ -111,11 +120,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     sp.set_defaults(func=_serve)
 
 
-def _bank(path: Path):  # type: ignore[no-untyped-def]
+def _bank(path: Path, root_cutoff_hz: float | None = None):  # type: ignore[no-untyped-def]
     from protos.policy import CONTROL_HZ
     from services.trainer.references import ReferenceBank, load_trajectories
 
-    return ReferenceBank.from_trajectories(load_trajectories(path), CONTROL_HZ)
+    if root_cutoff_hz is not None and not root_cutoff_hz > 0:
+        raise InvalidInput("root_cutoff_hz", f"must be > 0, got {root_cutoff_hz}")
+    return ReferenceBank.from_trajectories(load_trajectories(path), CONTROL_HZ, root_cutoff_hz=root_cutoff_hz)
 
 
 def _goal_sampling(args: argparse.Namespace) -> dict[str, Any]:
@@ -133,19 +144,27 @@ def _train(args: argparse.Namespace) -> int:
     task = make_task(args.task)
     iterations = _positive("iterations", args.iterations)
     num_envs = _positive("num_envs", args.num_envs)
-    bank = _bank(args.references)
+    bank = _bank(args.references, args.root_cutoff_hz)
+    from dataclasses import replace
+
     import torch
 
     from services.trainer.env import EnvConfig
     from services.trainer.export import export_policy
-    from services.trainer.train import Progress, RunnerConfig, train
+    from services.trainer.train import ActorCriticConfig, Progress, RunnerConfig, train
 
     torch.set_num_threads(1)
     env_cfg = EnvConfig(threads=_positive("threads", args.threads), mode=args.mode, **_goal_sampling(args))
+    model = ActorCriticConfig()
+    if args.init_noise_std is not None:
+        if not args.init_noise_std > 0:
+            raise InvalidInput("init_noise_std", f"must be > 0, got {args.init_noise_std}")
+        model = replace(model, init_noise_std=args.init_noise_std)
     runner_cfg = RunnerConfig(
         num_steps_per_env=_positive("steps_per_env", args.steps_per_env),
         save_interval=_positive("save_interval", args.save_interval),
         seed=args.seed,
+        model=model,
     )
 
     def report(p: Progress) -> None:

@@ -456,9 +456,14 @@ class G1TrackingEnv(VecEnv):
 
     def _terminated(self, v: StepView) -> np.ndarray:
         out = np.zeros(self.num_envs, dtype=bool)
+        self.termination_hits: dict[str, np.ndarray] = {}
+        """Per termination term, which envs it ended at the last step."""
         for term in self.task.terminations:
-            out |= term(v).numpy()
-        return out | ~np.isfinite(self.state).all(axis=1)
+            hit = term(v).numpy()
+            self.termination_hits[term.name] = hit
+            out |= hit
+        self.termination_hits["non_finite"] = np.asarray(~np.isfinite(self.state).all(axis=1), dtype=bool)
+        return out | self.termination_hits["non_finite"]
 
     def _finish(self, ids: np.ndarray, failed: np.ndarray, log: dict) -> None:
         if self.env_cfg.adaptive_sampling:
@@ -485,6 +490,8 @@ class G1TrackingEnv(VecEnv):
         st["error_sum"] += float(errors.sum())
         st["errors"] += int(errors.size)
         log["/episode/terminated"] = torch.tensor(float(failed.mean()))
+        for name, hit in self.termination_hits.items():  # share of the finished episodes each ended
+            log[f"/termination/{name}"] = torch.tensor(float(hit[ids].mean()))
         if eligible.any():
             log["/task/success"] = torch.tensor(float(self.success[ids][eligible].mean()))
 

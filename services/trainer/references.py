@@ -30,6 +30,7 @@ from services.trainer.scene import HANDS, KEY_BODIES
 
 __all__ = [
     "DEFAULT_CUTOFF_HZ",
+    "DEFAULT_ROOT_CUTOFF_HZ",
     "AdaptivePhaseSampler",
     "ReferenceBank",
     "gaussian_lowpass",
@@ -44,6 +45,14 @@ resampling to the 50 Hz control rate interpolates linearly, which leaves a veloc
 of retargeted mocap) while keeping a punch's reach (the demo Punch batch: the wrist's closest
 approach to its target moves by ≤ 6 mm, against 2–4 cm at 6 Hz). Clips at ≤ 16 fps pass unfiltered
 (the cutoff is at or above their Nyquist rate)."""
+
+DEFAULT_ROOT_CUTOFF_HZ: float | None = None
+"""Low-pass cutoff of the root (pelvis) position and orientation, Hz; None = the joints' cutoff.
+A lower one (e.g. 3 Hz, ``--root-cutoff-hz``) calms the prior's pelvis wobble: on the demo Punch
+batch the median pelvis speed is 0.34 m/s at 8 Hz and 0.13 m/s at 3 Hz, and a first-frame glitch
+of ~1 m/s (which every episode starting there inherits as its initial velocity) drops to 0.3 m/s.
+Not the default: the documented Punch runs used the joints' 8 Hz, and 3 Hz has not been measured
+in training (a 6-iteration pilot showed no difference)."""
 
 logger = logging.getLogger(__name__)
 
@@ -108,28 +117,37 @@ def gaussian_lowpass(x: np.ndarray, cutoff_hz: float, fps: float) -> np.ndarray:
     return out.reshape(x.shape)
 
 
-def smooth_trajectory(traj: RobotTrajectory, cutoff_hz: float) -> RobotTrajectory:
-    """``traj`` with root position, orientation and joint positions low-passed at ``cutoff_hz``.
+def smooth_trajectory(
+    traj: RobotTrajectory, cutoff_hz: float, root_cutoff_hz: float | None = None
+) -> RobotTrajectory:
+    """``traj`` with its joints low-passed at ``cutoff_hz`` and its root at ``root_cutoff_hz``.
+
+    ``root_cutoff_hz`` None: the root at ``cutoff_hz`` too.
 
     Quaternions are sign-aligned frame to frame, filtered component-wise and renormalised (for
     the small rotations within one kernel width this equals filtering on the tangent space).
     Joint positions stay inside the G1's limits. Hand commands and objects are unchanged.
     """
-    if cutoff_hz <= 0.0 or cutoff_hz >= traj.fps / 2.0:
+    root_hz = cutoff_hz if root_cutoff_hz is None else root_cutoff_hz
+
+    def passes(hz: float) -> bool:
+        return hz <= 0.0 or hz >= traj.fps / 2.0
+
+    if passes(cutoff_hz) and passes(root_hz):
         return traj
     quat = np.array(traj.root_quat, dtype=np.float64)
-    flips = np.cumprod(np.where(np.sum(quat[1:] * quat[:-1], axis=1) < 0.0, -1.0, 1.0))
-    quat[1:] *= flips[:, None]
-    quat = gaussian_lowpass(quat, cutoff_hz, traj.fps)
-    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
-    robot = g1()
-    joints = np.clip(gaussian_lowpass(traj.joint_pos, cutoff_hz, traj.fps), robot.pos_lower, robot.pos_upper)
-    return dataclasses.replace(
-        traj,
-        root_pos=gaussian_lowpass(traj.root_pos, cutoff_hz, traj.fps),
-        root_quat=quat,
-        joint_pos=joints,
-    )
+    root_pos = np.array(traj.root_pos, dtype=np.float64)
+    if not passes(root_hz):
+        flips = np.cumprod(np.where(np.sum(quat[1:] * quat[:-1], axis=1) < 0.0, -1.0, 1.0))
+        quat[1:] *= flips[:, None]
+        quat = gaussian_lowpass(quat, root_hz, traj.fps)
+        quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+        root_pos = gaussian_lowpass(root_pos, root_hz, traj.fps)
+    joints = np.array(traj.joint_pos, dtype=np.float64)
+    if not passes(cutoff_hz):
+        robot = g1()
+        joints = np.clip(gaussian_lowpass(joints, cutoff_hz, traj.fps), robot.pos_lower, robot.pos_upper)
+    return dataclasses.replace(traj, root_pos=root_pos, root_quat=quat, joint_pos=joints)
 
 
 @dataclass(frozen=True)
@@ -183,8 +201,12 @@ class ReferenceBank:
         trajectories: Sequence[RobotTrajectory],
         hz: float,
         cutoff_hz: float | None = DEFAULT_CUTOFF_HZ,
+        root_cutoff_hz: float | None = DEFAULT_ROOT_CUTOFF_HZ,
     ) -> ReferenceBank:
-        """Low-pass (:func:`smooth_trajectory`; None = raw), resample every clip to ``hz`` and run FK.
+        """Low-pass every clip, resample it to ``hz`` and run FK.
+
+        :func:`smooth_trajectory`: joints at ``cutoff_hz``, the root at ``root_cutoff_hz``;
+        ``cutoff_hz`` None = raw.
 
         Raises:
             InvalidInput: No clip, or a clip shorter than 1 s.
@@ -192,7 +214,7 @@ class ReferenceBank:
         if not trajectories:
             raise InvalidInput("references", "no reference trajectories")
         if cutoff_hz is not None:
-            trajectories = [smooth_trajectory(t, cutoff_hz) for t in trajectories]
+            trajectories = [smooth_trajectory(t, cutoff_hz, root_cutoff_hz) for t in trajectories]
         motions = [ReferenceMotion.from_trajectory(t, hz) for t in trajectories]
         for i, m in enumerate(motions):
             if m.num_frames < int(hz):
