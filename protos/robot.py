@@ -3,9 +3,11 @@
 Keys (DESIGN.md "Zenoh"; ``{id}`` checked by :func:`check_robot_id`), all real-time priority:
 ``dreamctl/robot/{id}/state`` (StateMsg, robot → gateway, express, block), ``.../cmd``
 (CommandMsg, gateway → robot, express, drop if congested), ``.../estop`` (EStopMsg, anyone,
-reliable, block), ``.../status`` (JSON :class:`GatewayStatus`, gateway → anyone, ~2 Hz) and
+reliable, block), ``.../status`` (JSON :class:`GatewayStatus`, gateway → anyone, ~2 Hz),
 ``.../task`` (JSON :class:`protos.task_command.TaskCommand`, gateway → robot side, reliable: the
-accepted task command of an autonomous policy, for whoever places the task's object).
+accepted task command of an autonomous policy, for whoever places the task's object) and
+``.../start`` (JSON :class:`protos.task_command.TaskCommand`, operator → gateway, reliable: the
+Zenoh twin of ``POST /v1/control/start``; a refused one is reported in the status).
 
 Every binary message is little-endian, packed, fixed size, and starts with the same 24-byte
 header; fields follow Unitree's ``LowState_`` / ``LowCmd_`` (per motor ``q, dq, tau_est`` and
@@ -50,6 +52,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from protos.embodiment import NUM_JOINTS
 from protos.errors import InvalidInput
+from protos.task_command import TaskCommand
 
 __all__ = [
     "CMD_FLAG_DAMPING",
@@ -189,6 +192,17 @@ class RobotKeys:
     def task(self) -> str:
         """``dreamctl/robot/{id}/task``."""
         return f"{KEY_PREFIX}/{self.robot_id}/task"
+
+    @property
+    def start(self) -> str:
+        """``dreamctl/robot/{id}/start``: a JSON ``TaskCommand`` that starts the loaded policy.
+
+        The same validated start as ``POST /v1/control/start`` with body ``{"command": ...}``
+        (``{}`` for a policy without a task command); a malformed, invalid or untimely request is
+        refused and counted in :attr:`GatewayStatus.start_refusals`, with its reason in
+        :attr:`GatewayStatus.last_start_refusal`.
+        """
+        return f"{KEY_PREFIX}/{self.robot_id}/start"
 
 
 def _zeros() -> np.ndarray:
@@ -477,3 +491,13 @@ class GatewayStatus(BaseModel):
     """Most recent safety events, oldest first (per-tick clamps at most once a second)."""
     safety_counts: dict[str, int] = Field(default_factory=dict)
     """Safety events so far by kind, every clamp counted."""
+    task_command: TaskCommand | None = None
+    """The task command of the current (or last) run of a policy with a task interface; None
+    before one, for other sources, and after a new policy is loaded."""
+    episode_t_s: float | None = None
+    """Episode clock of the policy: the t its next ``running`` tick observes, s (0 from a start
+    until ``running`` begins, then +1/control_hz per tick); None without a ``clock`` term."""
+    start_refusals: int = 0
+    """Start requests on the Zenoh ``start`` key refused (malformed, invalid command, conflict)."""
+    last_start_refusal: str | None = None
+    """Why the newest refused Zenoh start request was refused (``field: reason``)."""

@@ -12,17 +12,18 @@ from typing import Annotated
 
 import zenoh
 from fastapi import APIRouter, Depends, FastAPI, Request
-from pydantic import BaseModel
+from pydantic import BaseModel, ConfigDict
 from starlette.exceptions import HTTPException
 
 from protos.policy import PolicyInfo, PolicyLoadRequest
 from protos.robot import GatewayMode, GatewayStatus
+from protos.task_command import TaskCommand
 from services.common.app import create_app, metrics_registry, settings_dependency
 from services.robot_gateway.config import GatewaySettings
 from services.robot_gateway.gateway import Gateway, GatewayConflict
 from services.robot_gateway.service import GatewayCollector, open_gateway, resolve_policy_request
 
-__all__ = ["ControlResponse", "create_gateway_app"]
+__all__ = ["ControlResponse", "StartRequest", "create_gateway_app"]
 
 
 class ControlResponse(BaseModel):
@@ -30,6 +31,16 @@ class ControlResponse(BaseModel):
 
     mode: GatewayMode
     """The gateway's mode after the request."""
+
+
+class StartRequest(BaseModel):
+    """Optional body of ``POST /v1/control/start``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    command: TaskCommand | None = None
+    """The task command of an autonomous policy (its goal in the start frame), validated against
+    the policy's ``task_command`` spec; None for a policy without one, or a replay."""
 
 
 def get_gateway(request: Request) -> Gateway:
@@ -61,11 +72,17 @@ def load_policy(body: PolicyLoadRequest, gateway: GatewayDep, settings: Settings
         raise _conflict(exc) from None
 
 
-@control.post("/start", responses={409: {"description": "No policy, or no fresh state"}})
-def start(gateway: GatewayDep) -> ControlResponse:
-    """Ramp in to the policy's default pose, then run it."""
+@control.post(
+    "/start",
+    responses={
+        409: {"description": "No policy, already active, or no fresh state"},
+        422: {"description": "The task command does not fit the policy (field named)"},
+    },
+)
+def start(gateway: GatewayDep, body: StartRequest | None = None) -> ControlResponse:
+    """Validate the task command, publish it to the robot side, ramp in to the default pose, run."""
     try:
-        return ControlResponse(mode=gateway.start())
+        return ControlResponse(mode=gateway.start(body.command if body is not None else None))
     except GatewayConflict as exc:
         raise _conflict(exc) from None
 

@@ -36,6 +36,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     _zenoh_args(run)
     run.add_argument("--policy", type=Path, help="policy metadata JSON or artifact directory to load")
     run.add_argument("--start", action="store_true", help="start the policy once state arrives")
+    run.add_argument(
+        "--target",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="with --start: the task command's target_pos (start frame, m) for an autonomous policy",
+    )
     run.add_argument("--record", type=Path, help="record states and commands to this .dcrec file")
     run.add_argument("--host", help="HTTP bind address")
     run.add_argument("--port", type=int, help="HTTP port")
@@ -103,7 +110,7 @@ def _settings(args: argparse.Namespace, **extra: Any) -> Any:
     return GatewaySettings(**{k: v for k, v in overrides.items() if v is not None})
 
 
-def _serve(settings: Any, start: bool = False) -> int:
+def _serve(settings: Any, start: bool = False, command: Any = None) -> int:
     import uvicorn
 
     from services.robot_gateway.app import create_gateway_app
@@ -111,13 +118,13 @@ def _serve(settings: Any, start: bool = False) -> int:
     logging.getLogger().setLevel(settings.log_level)  # the CLI entry point installed the handler
     app = create_gateway_app(settings)
     if start:  # the lifespan creates the gateway once uvicorn runs; start it when state is fresh
-        threading.Thread(target=_start_when_ready, args=(app,), daemon=True).start()
+        threading.Thread(target=_start_when_ready, args=(app, command), daemon=True).start()
 
     uvicorn.run(app, host=settings.host, port=settings.port, log_config=None)
     return 0
 
 
-def _start_when_ready(app: Any, timeout_s: float = 30.0) -> None:
+def _start_when_ready(app: Any, command: Any = None, timeout_s: float = 30.0) -> None:
     from services.robot_gateway.gateway import GatewayConflict
 
     deadline = time.monotonic() + timeout_s
@@ -125,17 +132,28 @@ def _start_when_ready(app: Any, timeout_s: float = 30.0) -> None:
         gateway = getattr(app.state, "gateway", None)
         if gateway is not None:
             try:
-                gateway.start()
+                gateway.start(command)
                 return
             except GatewayConflict:
                 pass
+            except InvalidInput as exc:  # a command that does not fit the policy: never retried
+                logger.error("--start refused: %s", exc)
+                return
         time.sleep(0.2)
     logger.error("--start: no fresh state within %.0f s", timeout_s)
 
 
 def _run(args: argparse.Namespace) -> int:
+    from protos.task_command import TaskCommand
+
+    if args.target is not None and not args.start:
+        raise InvalidInput("--target", "is the task command of --start; give --start too")
     extra = {"policy": args.policy, "record": args.record, "host": args.host, "port": args.port}
-    return _serve(_settings(args, **extra), start=args.start)
+    try:
+        command = TaskCommand(target_pos=args.target) if args.target is not None else None
+    except ValueError as exc:
+        raise InvalidInput("--target", str(exc)) from None
+    return _serve(_settings(args, **extra), start=args.start, command=command)
 
 
 def _serve_cmd(args: argparse.Namespace) -> int:

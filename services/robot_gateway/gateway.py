@@ -12,6 +12,13 @@ every period. Leaving ``damping`` needs fresh state *and* a new start request. E
 or HTTP) publishes the damping command at once, from the caller's thread. The watchdog also
 wakes the loop between periods at the instant the state goes stale, so damping follows a
 dead stream within the watchdog threshold, not a period later.
+
+Task commands (``protos.task_command``): a start may carry a :class:`TaskCommand` (HTTP body or
+the Zenoh ``start`` key). It is validated against the loaded policy's ``task_command`` spec
+before anything moves (a bad one is refused and the mode is unchanged); an accepted one is
+published on ``dreamctl/robot/{id}/task`` (reliable) before the ramp-in, so the robot side places
+the task's object while the robot ramps in, and the policy's episode clock restarts: t = 0 at the
+first ``running`` tick, +1/control_hz per tick.
 """
 
 from __future__ import annotations
@@ -25,8 +32,10 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
+from pydantic import ValidationError
 
 from protos.embodiment import G1Embodiment, g1
+from protos.errors import InvalidInput
 from protos.policy import PolicyInfo
 from protos.robot import (
     CommandMsg,
@@ -39,13 +48,14 @@ from protos.robot import (
     decode_state,
     encode_command,
 )
+from protos.task_command import TaskCommand, TaskCommandSpec, validate_command
 from services.robot_gateway import safety
 from services.robot_gateway.config import GatewaySettings
 from services.robot_gateway.policy_runner import load_policy
 from services.robot_gateway.recording import KIND_COMMAND, KIND_ESTOP, KIND_STATE, Recorder
 from services.robot_gateway.scheduler import DeadlineScheduler, PhaseLock, percentile_ms
 from services.robot_gateway.sources import CommandSource, PolicySource, SourceOutput
-from services.robot_gateway.zenoh_io import COMMAND_QOS, subscribe_bytes
+from services.robot_gateway.zenoh_io import COMMAND_QOS, TASK_QOS, subscribe_bytes
 
 __all__ = ["ACTIVE_MODES", "Gateway", "GatewayConflict"]
 
@@ -87,6 +97,12 @@ class Gateway:
         """What ``running`` executes."""
         self.policy_info: PolicyInfo | None = None
         """The loaded policy, if the source is one."""
+        self.task_command: TaskCommand | None = None
+        """The accepted task command of the current (or last) run, if the policy takes one."""
+        self.start_refusals = 0
+        """Zenoh start requests refused."""
+        self.last_start_refusal: str | None = None
+        """Reason of the newest refused Zenoh start request."""
         period = settings.period_s
         spin, window = settings.spin_us * 1e-6, settings.stats_window
         self.scheduler = DeadlineScheduler(period, spin_s=spin, window=window)
@@ -113,9 +129,11 @@ class Gateway:
         self._session = session
         self._cmd_pub = session.declare_publisher(self.keys.cmd, **COMMAND_QOS)
         self._status_pub = session.declare_publisher(self.keys.status)
+        self._task_pub = session.declare_publisher(self.keys.task, **TASK_QOS)
         self._subs = [
             subscribe_bytes(session, self.keys.state, self._on_state),
             subscribe_bytes(session, self.keys.estop, self._on_estop),
+            subscribe_bytes(session, self.keys.start, self._on_start),
         ]
 
     # ------------------------------------------------------------------ inputs (Zenoh threads)
@@ -136,6 +154,25 @@ class Gateway:
         msg = self.estop_decoder.decode(payload)  # counted when malformed, but still a stop (fail-safe)
         self.estop(f"zenoh:{msg.source}" if msg is not None else "zenoh:malformed")
 
+    def _on_start(self, payload: bytes) -> None:
+        """A start request on the Zenoh ``start`` key: a JSON TaskCommand, validated like HTTP's."""
+        try:
+            command = TaskCommand.model_validate_json(payload or b"{}")
+        except ValidationError as exc:  # not JSON, or not a TaskCommand
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first["loc"])
+            self._refuse_start(f"command.{where}" if where else "command", first["msg"])
+            return
+        try:
+            mode = self.start(command)
+        except InvalidInput as exc:
+            self._refuse_start(exc.field, exc.reason)
+            return
+        except GatewayConflict as exc:
+            self._refuse_start("start", str(exc))
+            return
+        logger.info("started over zenoh (%s): %s", mode, command.model_dump_json())
+
     # ------------------------------------------------------------------ requests (any thread)
 
     def load_policy(self, path: Path) -> PolicyInfo:
@@ -146,10 +183,11 @@ class Gateway:
             InvalidInput: The policy is invalid or does not match the robot.
         """
         loaded = load_policy(path, self.robot, self.settings.control_hz)
+        source = PolicySource(loaded)
         with self._lock:
             if self.mode in ACTIVE_MODES:
                 raise GatewayConflict(f"cannot change the policy while {self.mode}; stop first")
-            self.source, self.policy_info = PolicySource(loaded), loaded.info
+            self.source, self.policy_info, self.task_command = source, loaded.info, None
         return loaded.info
 
     def set_source(self, source: CommandSource) -> None:
@@ -157,19 +195,32 @@ class Gateway:
         with self._lock:
             if self.mode in ACTIVE_MODES:
                 raise GatewayConflict(f"cannot change the source while {self.mode}; stop first")
-            self.source, self.policy_info = source, None
+            self.source, self.policy_info, self.task_command = source, None, None
 
-    def start(self) -> GatewayMode:
+    def task_spec(self) -> TaskCommandSpec | None:
+        """The task interface of the selected policy (None: no policy, a replay, or none declared)."""
+        source = self.source
+        return source.policy.meta.task_command if isinstance(source, PolicySource) else None
+
+    def start(self, command: TaskCommand | None = None) -> GatewayMode:
         """Begin ramp-in from the measured pose to the source's initial pose.
+
+        Args:
+            command: The task command of an autonomous policy (None: an empty one, for a policy
+                without a target or a replay). Validated against the policy's ``task_command``
+                spec; once accepted it is published on ``keys.task`` before the ramp-in.
 
         Raises:
             GatewayConflict: No source, already active, stale state, or the robot has fallen.
+            InvalidInput: The command does not fit the policy (``command.target_pos`` named).
         """
         with self._lock:
             if self.source is None:
                 raise GatewayConflict("no policy loaded (POST /v1/policies first)")
             if self.mode in ACTIVE_MODES:
                 raise GatewayConflict(f"already {self.mode}")
+            spec = self.task_spec()
+            accepted = validate_command(spec, command)  # before anything moves: refused ⇒ mode unchanged
             self.watchdog.rearm()
             now = time.monotonic_ns()
             trip, latest = self.watchdog.check(now), self._latest
@@ -178,6 +229,11 @@ class Gateway:
             state = latest[0]
             if safety.is_fallen(state.imu_quat, self.tilt_limit):
                 raise GatewayConflict(f"robot tilted {np.rad2deg(safety.tilt_angle(state.imu_quat)):.0f}°")
+            if spec is not None:  # the robot side places the task's object during the ramp-in
+                self._task_pub.put(accepted.model_dump_json())
+                logger.info("task command %s", accepted.model_dump_json())
+            self.task_command = accepted if spec is not None else None
+            self.source.reset()  # the episode clock restarts (again at the first running tick)
             start = np.clip(state.q, self.soft_lower, self.soft_upper)
             self._ramp = safety.Ramp(start, self.source.initial_pose.copy(), self.settings.ramp_in_s)
             self._last_cmd = None
@@ -234,6 +290,7 @@ class Gateway:
             sub.undeclare()
         self._cmd_pub.undeclare()
         self._status_pub.undeclare()
+        self._task_pub.undeclare()
         if self.recorder is not None:
             self.recorder.close()
 
@@ -348,6 +405,12 @@ class Gateway:
         if self.recorder is not None:
             self.recorder.write(KIND_COMMAND, payload)
 
+    def _refuse_start(self, field: str, reason: str) -> None:
+        with self._lock:
+            self.start_refusals += 1
+            self.last_start_refusal = f"{field}: {reason}"
+        logger.warning("zenoh start refused: %s: %s", field, reason)
+
     def _damp(self, kind: str, detail: str) -> None:
         self._set_mode("damping", time.monotonic_ns())
         self.events.add(kind, detail, "damping")
@@ -383,7 +446,17 @@ class Gateway:
             decode_errors=errors,
             safety_events=list(self.events.events)[-20:],
             safety_counts=dict(self.events.counts),
+            task_command=self.task_command,
+            episode_t_s=self._episode_t_s(),
+            start_refusals=self.start_refusals,
+            last_start_refusal=self.last_start_refusal,
         )
+
+    def _episode_t_s(self) -> float | None:
+        source = self.source
+        if not isinstance(source, PolicySource) or source.builder.episode_s is None:
+            return None
+        return source.builder.t_s
 
     def _status_loop(self) -> None:
         period = 1.0 / self.settings.status_hz

@@ -2,8 +2,13 @@
 
 The term functions are the shared ones of :mod:`protos.observations` (the trainer's env calls the
 same functions on its N simulated robots); this module only adapts one :class:`StateMsg` (plus
-the last action and, for reference-tracking policies, the reference played in time) to their
-inputs. The layout (order, scale, clip) comes from the policy metadata.
+the last action, the episode clock of an autonomous policy and, for reference-tracking policies,
+the reference played in time) to their inputs. The layout (order, scale, clip) comes from the
+policy metadata.
+
+The episode clock: build ``k`` after :meth:`ObservationBuilder.reset` (the ``k``-th control
+period of ``running``, from 0) observes ``t = k / control_hz`` and, with a ``clock`` term, the
+phase ``episode_phase(t, task_command.episode_s)`` (``protos.observations``).
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ __all__ = [
     "ObservationBuilder",
     "base_ang_vel",
     "base_quat",
+    "clock",
     "hand_state",
     "joint_pos_rel",
     "joint_vel_rel",
@@ -43,12 +49,14 @@ class ObsInputs:
         last_action: (action_dim,) the previous raw policy output (zeros before the first).
         default_joint_pos: (29,) the policy's default pose, rad.
         reference: The reference motion and the frame reached in it, or None.
+        phase: The episode clock phase t / T in [0, 1], or None (no ``clock`` term).
     """
 
     state: StateMsg
     last_action: np.ndarray
     default_joint_pos: np.ndarray
     reference: tuple[ReferenceMotion, int] | None = None
+    phase: float | None = None
 
     def sources(self) -> shared.ObsSources:
         """The shared term inputs of this state."""
@@ -64,6 +72,7 @@ class ObsInputs:
             last_action=self.last_action,
             default_joint_pos=self.default_joint_pos,
             reference=window,
+            phase=None if self.phase is None else np.asarray(self.phase),
         )
 
 
@@ -86,6 +95,7 @@ joint_vel_rel = TERMS["joint_vel_rel"]
 last_action = TERMS["last_action"]
 hand_state = TERMS["hand_state"]
 object_pose_b = TERMS["object_pose_b"]
+clock = TERMS["clock"]
 
 
 class ObservationBuilder:
@@ -100,7 +110,8 @@ class ObservationBuilder:
                 resampled to the control rate; played one frame per :meth:`build`.
 
         Raises:
-            InvalidInput: A term is unknown, or reference terms without a reference.
+            InvalidInput: A term is unknown, reference terms without a reference, or a ``clock``
+                term without ``task_command.episode_s``.
         """
         shared.check_layout(meta.observation)
         needs = [t.name for t in meta.observation if t.name in REFERENCE_TERMS]
@@ -110,8 +121,16 @@ class ObservationBuilder:
         self.terms = list(meta.observation)
         self.default_joint_pos = np.asarray(meta.default_joint_pos, dtype=np.float64)
         self.reference = reference if needs else None
+        self.dt = 1.0 / meta.control_hz
+        """Control period, s: the episode clock's step."""
+        has_clock = any(t.name == "clock" for t in meta.observation)
+        if has_clock and meta.task_command is None:
+            raise InvalidInput("metadata.task_command", "a clock observation needs task_command.episode_s")
+        self.episode_s = meta.task_command.episode_s if has_clock and meta.task_command else None
+        """T of the ``clock`` term, s, or None without one."""
         self.frame = 0
-        """Frame of the reference the next :meth:`build` observes (advances by one per build)."""
+        """Builds since :meth:`reset`: the reference frame and the clock step the next
+        :meth:`build` observes (t = frame / control_hz)."""
         self._layout: list[tuple[str, slice]] = []
         start = 0
         for term in meta.observation:
@@ -124,17 +143,29 @@ class ObservationBuilder:
         return list(self._layout)
 
     def reset(self) -> None:
-        """Restart the reference from its first frame."""
+        """Restart the reference from its first frame and the episode clock from 0."""
         self.frame = 0
 
+    @property
+    def t_s(self) -> float:
+        """Episode time the next :meth:`build` observes, s."""
+        return self.frame * self.dt
+
+    def phase(self) -> float | None:
+        """The clock phase the next :meth:`build` observes, or None without a ``clock`` term."""
+        if self.episode_s is None:
+            return None
+        return float(shared.episode_phase(self.t_s, self.episode_s))
+
     def build(self, state: StateMsg, last_action: np.ndarray) -> np.ndarray:
-        """The observation (obs_dim,) float32 for ``state``; advances the reference by one frame.
+        """The observation (obs_dim,) float32 for ``state``; advances the reference and clock by one step.
 
         Raises:
             ValueError: A term produced the wrong number of values.
         """
         ref = None if self.reference is None else (self.reference, self.frame)
-        inputs = ObsInputs(state, np.asarray(last_action, dtype=np.float64), self.default_joint_pos, ref)
+        action = np.asarray(last_action, dtype=np.float64)
+        inputs = ObsInputs(state, action, self.default_joint_pos, ref, self.phase())
         obs = shared.build_observation(self.terms, inputs.sources())
         if obs.shape != (self.obs_dim,):
             raise ValueError(f"observation has shape {obs.shape}, metadata says ({self.obs_dim},)")

@@ -2,7 +2,9 @@
 
 Physics runs on an absolute-deadline scheduler at ``physics_hz``; the state is published every
 ``physics_hz / state_hz`` steps right after the step. Commands arriving on ``cmd`` replace the
-latest command; any sample on ``estop`` latches the robot's damping mode. The node also
+latest command; any sample on ``estop`` latches the robot's damping mode; a task command on
+``task`` (JSON ``TaskCommand``, sent by the gateway at each accepted start) places the scene's
+task object at its ``target_pos`` (start frame = the sim world). The node also
 measures what the robot sees: state→command latency (receive time of a command minus the send
 time of the state it names in ``state_seq``, both on this process's monotonic clock) and
 commands lost in transit (gaps in the command ``seq``).
@@ -25,6 +27,7 @@ import zenoh
 
 from protos.errors import InvalidInput
 from protos.robot import MessageDecoder, RobotKeys, decode_command, decode_estop, encode_state
+from protos.task_command import TaskCommand
 from services.robot_gateway.scheduler import DeadlineScheduler, percentile_ms
 from services.robot_gateway.sim_robot import SimRobot, VideoRecorder
 from services.robot_gateway.zenoh_io import STATE_QOS, subscribe_bytes
@@ -99,6 +102,10 @@ class SimRobotNode:
         self.cmd_decoder = MessageDecoder("command", decode_command)
         self.estop_decoder = MessageDecoder("estop", decode_estop)
         self.estops = 0
+        self.tasks_placed = 0
+        """Task commands whose target was placed."""
+        self.task_errors = 0
+        """Task commands refused (malformed, or a target for a scene without a movable object)."""
         self.states_sent = 0
         self.commands_missed = 0
         self.latency_ns: list[int] = []
@@ -110,6 +117,7 @@ class SimRobotNode:
         self._subs = [
             subscribe_bytes(session, self.keys.cmd, self._on_cmd),
             subscribe_bytes(session, self.keys.estop, self._on_estop),
+            subscribe_bytes(session, self.keys.task, self._on_task),
         ]
         self.video = VideoRecorder(self.sim, config.video, fps=config.video_fps) if config.video else None
 
@@ -131,6 +139,19 @@ class SimRobotNode:
         self.estops += 1
         self.sim.estop()
         logger.warning("e-stop received: damping until the gateway acknowledges")
+
+    def _on_task(self, payload: bytes) -> None:
+        try:
+            command = TaskCommand.model_validate_json(payload)
+            if command.target_pos is not None:
+                self.sim.place_target(np.asarray(command.target_pos))
+        except ValueError as exc:  # pydantic's ValidationError and InvalidInput are ValueErrors
+            self.task_errors += 1
+            logger.warning("task command refused: %s", exc)
+            return
+        if command.target_pos is not None:
+            self.tasks_placed += 1
+            logger.info("task object placed at %s (start frame)", command.target_pos)
 
     def stop(self) -> None:
         """Ask :meth:`run` to return after the current step."""
@@ -174,6 +195,8 @@ class SimRobotNode:
             "commands_missed": self.commands_missed,
             "command_decode_errors": dict(self.cmd_decoder.errors),
             "estops": self.estops,
+            "tasks_placed": self.tasks_placed,
+            "task_errors": self.task_errors,
             "latency_samples": len(lat),
             "latency_p50_ms": percentile_ms(lat, 50),
             "latency_p99_ms": percentile_ms(lat, 99),

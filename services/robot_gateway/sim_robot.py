@@ -73,8 +73,11 @@ def _no_objects(spec: mujoco.MjSpec) -> None:
 
 
 def _punch_target(spec: mujoco.MjSpec) -> None:
-    """A fixed, non-colliding target sphere 0.45 m ahead of the pelvis at chest height."""
-    body = spec.worldbody.add_body(name="target", pos=[0.45, 0.0, 1.0])
+    """A non-colliding target sphere, 0.45 m ahead of the pelvis at chest height.
+
+    A mocap body: a task command moves it (:meth:`SimRobot.place_target`) without recompiling.
+    """
+    body = spec.worldbody.add_body(name="target", pos=[0.45, 0.0, 1.0], mocap=True)
     body.add_geom(
         type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.05, 0, 0], contype=0, conaffinity=0, rgba=[1, 0.2, 0.2, 1]
     )
@@ -178,6 +181,8 @@ class SimRobot:
         self._pelvis = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "pelvis")
         obj = SCENES[task].object_body
         self._object = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, obj) if obj else -1
+        self._mocap = int(m.body_mocapid[self._object]) if self._object >= 0 else -1
+        self._target_pos: np.ndarray | None = None  # placed by the next step (the physics thread)
         self._cmd: tuple[CommandMsg, int] | None = None
         self.estopped = False
         """Latched by an e-stop; cleared by the next damping command (the gateway's acknowledgement)."""
@@ -207,6 +212,24 @@ class SimRobot:
         if self._first_cmd_ns is None:
             self._first_cmd_ns = rx_ns
 
+    def place_target(self, pos: np.ndarray) -> None:
+        """Move the task object to ``pos`` (3,) m, world = start frame, from the next :meth:`step`.
+
+        The sim robot starts at the world origin facing +x, so a task command's start-frame
+        target is its world position. Safe to call from another thread (the step applies it).
+
+        Raises:
+            InvalidInput: The scene has no movable (mocap) task object.
+        """
+        if self._mocap < 0:
+            raise InvalidInput("target_pos", f"task {self.task!r} has no movable task object to place")
+        self._target_pos = np.asarray(pos, dtype=np.float64).reshape(3).copy()
+
+    @property
+    def object_pos(self) -> np.ndarray | None:
+        """(3,) world position of the task object (its mocap position), or None without one."""
+        return None if self._mocap < 0 else self.data.mocap_pos[self._mocap].copy()
+
     def held(self, now_ns: int | None = None) -> bool:
         """Whether the gantry of ``hold_s`` still holds the pelvis at monotonic ``now_ns``."""
         if self.hold_ns is None:
@@ -227,6 +250,8 @@ class SimRobot:
         """One physics step with the torques of the latest command (or damping)."""
         now = time.monotonic_ns() if now_ns is None else now_ns
         d, cmd = self.data, self._cmd
+        if self._target_pos is not None:
+            d.mocap_pos[self._mocap], self._target_pos = self._target_pos, None
         q, dq = d.qpos[self._qadr], d.qvel[self._vadr]
         fresh = cmd is not None and now - cmd[1] <= self.cmd_timeout_ns
         if cmd is not None and fresh and not self.estopped:

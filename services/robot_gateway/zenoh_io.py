@@ -9,10 +9,12 @@ a period, and the robot ignores commands older than its timeout). State uses ``R
 ``express`` too but ``BLOCK``: the gateway damps on any gap in the state ``seq``, and ``DROP``
 loses about one sample in 5000 on a loaded 2-core machine even on loopback (measured), which
 would trip it for nothing; 450 bytes at 500 Hz never congests a real link. E-stop is
-``RELIABLE`` with ``BLOCK`` so it is never dropped.
+``RELIABLE`` with ``BLOCK`` so it is never dropped; so are the task command (gateway → robot
+side, once per start) and the Zenoh start request (operator → gateway).
 
 Access control: :func:`robot_acl` is the ACL the robot side (or the router) enforces: only an
-authenticated ``gateway`` user may put on ``cmd``; docs/gateway.md shows it as JSON5.
+authenticated ``gateway`` user may put on ``cmd``, ``task`` and ``start`` (whatever moves the
+robot or its scene); docs/gateway.md shows it as JSON5.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ __all__ = [
     "COMMAND_QOS",
     "ESTOP_QOS",
     "STATE_QOS",
+    "TASK_QOS",
     "RobotACL",
     "open_session",
     "publish_estop",
@@ -60,6 +63,11 @@ ESTOP_QOS: dict[str, Any] = {
     "reliability": zenoh.Reliability.RELIABLE,
 }
 """Publisher options for e-stop: never dropped."""
+TASK_QOS: dict[str, Any] = {
+    "congestion_control": zenoh.CongestionControl.BLOCK,
+    "reliability": zenoh.Reliability.RELIABLE,
+}
+"""Publisher options for task commands and Zenoh start requests: rare, never dropped."""
 
 RobotACL = dict[str, Any]
 """A Zenoh ``access_control`` config section."""
@@ -81,9 +89,10 @@ def robot_acl(gateway_users: Sequence[str] = ("gateway",), robot_ids: str = "*")
     """The access-control section that lets only ``gateway_users`` publish commands.
 
     Default deny; everyone may exchange state, status and e-stop and declare subscribers
-    (including on ``cmd``, so the robot's command subscriber is visible), but a ``put`` or
-    ``delete`` on ``dreamctl/robot/{robot_ids}/cmd`` arriving over the network is allowed only
-    from a transport authenticated as one of ``gateway_users``. Enforced by the instance that
+    (including on ``cmd``, ``task`` and ``start``, so their subscribers are visible), but a
+    ``put`` or ``delete`` on ``dreamctl/robot/{robot_ids}/cmd`` (joint commands), ``.../task``
+    (the scene's task command) or ``.../start`` (a start request) arriving over the network is
+    allowed only from a transport authenticated as one of ``gateway_users``. Enforced by the instance that
     holds this config (the robot, or the router every client goes through).
 
     Args:
@@ -105,14 +114,14 @@ def robot_acl(gateway_users: Sequence[str] = ("gateway",), robot_ids: str = "*")
                 "id": "cmd-subscribe",
                 "permission": "allow",
                 "messages": ["declare_subscriber"],
-                "key_exprs": [f"{prefix}/cmd"],
+                "key_exprs": [f"{prefix}/cmd", f"{prefix}/task", f"{prefix}/start"],
             },
             {
                 "id": "cmd-publish",
                 "permission": "allow",
                 "flows": ["ingress"],
                 "messages": ["put", "delete"],
-                "key_exprs": [f"{prefix}/cmd"],
+                "key_exprs": [f"{prefix}/cmd", f"{prefix}/task", f"{prefix}/start"],
             },
         ],
         "subjects": [{"id": "anyone"}, {"id": "gateways", "usernames": list(gateway_users)}],

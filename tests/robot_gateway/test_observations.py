@@ -7,9 +7,10 @@ import pytest
 
 from protos.embodiment import g1
 from protos.errors import InvalidInput
-from protos.policy import OBSERVATION_TERMS, ObsTerm, default_metadata
+from protos.policy import AUTONOMOUS_OBSERVATION, OBSERVATION_TERMS, ObsTerm, default_metadata
 from protos.reference_motion import ReferenceMotion
 from protos.robot import StateMsg
+from protos.task_command import TaskCommandSpec
 from protos.trajectory import RobotTrajectory
 from services.robot_gateway import observations as obs
 
@@ -26,7 +27,8 @@ def _reference(frames: int = 20) -> ReferenceMotion:
 
 
 def _inputs(**state: object) -> obs.ObsInputs:
-    return obs.ObsInputs(StateMsg(**state), np.arange(29.0), g1().default_pos, (_reference(), 0))  # type: ignore[arg-type]
+    ref = (_reference(), 0)
+    return obs.ObsInputs(StateMsg(**state), np.arange(29.0), g1().default_pos, ref, phase=0.25)  # type: ignore[arg-type]
 
 
 def test_terms_cover_the_protocol_contract() -> None:
@@ -101,3 +103,27 @@ def test_reference_terms_play_the_reference_in_time() -> None:
     np.testing.assert_allclose(root[:, 4], 0.5, atol=1e-5)  # forward speed in the root frame
     builder.reset()
     np.testing.assert_allclose(builder.build(StateMsg(), np.zeros(29)), first)
+
+
+def test_clock_counts_control_periods_from_reset_and_rests_at_one() -> None:
+    spec = TaskCommandSpec(episode_s=0.1)  # 5 periods at 50 Hz
+    meta = default_metadata(g1(), task="punch").model_copy(
+        update={"observation": list(AUTONOMOUS_OBSERVATION), "task_command": spec}
+    )
+    builder = obs.ObservationBuilder(meta)
+    clock = dict(builder.layout)["clock"]
+    phases = [float(builder.build(StateMsg(), np.zeros(29))[clock][0]) for _ in range(8)]
+    np.testing.assert_allclose(phases, [0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.0, 1.0], atol=1e-6)
+    assert builder.t_s == pytest.approx(8 * 0.02) and builder.phase() == 1.0
+    vec = builder.build(StateMsg(), np.zeros(29))
+    np.testing.assert_allclose(vec[clock], [1.0, 0.0, 1.0], atol=1e-6)  # p, sin 2πp, cos 2πp
+    builder.reset()
+    np.testing.assert_allclose(builder.build(StateMsg(), np.zeros(29))[clock], [0.0, 0.0, 1.0], atol=1e-7)
+    np.testing.assert_allclose(obs.clock(_inputs()), [0.25, 1.0, 0.0], atol=1e-12)
+
+
+def test_clock_without_an_episode_length_is_refused() -> None:
+    meta = default_metadata(g1()).model_copy(update={"observation": list(AUTONOMOUS_OBSERVATION)})
+    with pytest.raises(InvalidInput, match="task_command"):
+        obs.ObservationBuilder(meta)
+    assert obs.ObservationBuilder(default_metadata(g1())).phase() is None

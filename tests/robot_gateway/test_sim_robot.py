@@ -103,3 +103,15 @@ def test_hold_keeps_the_pelvis_until_hold_s_after_the_first_command_then_lets_go
     assert np.abs(sim.data.qpos[:3] - start).max() > 1e-3
     with pytest.raises(InvalidInput, match="hold_s"):
         SimRobot("none", harness=True, hold_s=1.0)
+
+
+def test_a_task_command_places_the_punch_target() -> None:
+    sim = SimRobot("punch", harness=True)  # pelvis at (0, 0, 0.85), facing +x: world = start frame
+    sim.place_target(np.array([0.3, -0.2, 0.9]))
+    np.testing.assert_allclose(sim.object_pos, [0.45, 0.0, 1.0])  # applied by the physics step
+    sim.step(now_ns=0)
+    np.testing.assert_allclose(sim.object_pos, [0.3, -0.2, 0.9])
+    np.testing.assert_allclose(sim.state(1).object_pose, [0.3, -0.2, 0.05, 1, 0, 0, 0], atol=1e-9)
+    with pytest.raises(InvalidInput, match="no movable task object"):
+        SimRobot("none", harness=True).place_target(np.zeros(3))
+    assert SimRobot("none", harness=True).object_pos is None

@@ -9,7 +9,13 @@ from pathlib import Path
 import zenoh
 
 from protos.robot import RobotKeys
-from services.robot_gateway.zenoh_io import COMMAND_QOS, publish_estop, robot_acl, subscribe_bytes
+from services.robot_gateway.zenoh_io import (
+    COMMAND_QOS,
+    TASK_QOS,
+    publish_estop,
+    robot_acl,
+    subscribe_bytes,
+)
 
 
 def _wait(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
@@ -30,9 +36,11 @@ def test_acl_rejects_an_unauthorised_command_publisher(
     robot = peers(listen=True, acl=robot_acl(), dictionary_file=dictionary, user="robot", password="x")
     commands: list[bytes] = []
     estops: list[bytes] = []
+    tasks: list[bytes] = []
     subs = [
         subscribe_bytes(robot, keys.cmd, commands.append),
         subscribe_bytes(robot, keys.estop, estops.append),
+        subscribe_bytes(robot, keys.task, tasks.append),
     ]
     gateway = peers(user="gateway", password="gw-secret-0123")
     operator = peers(user="operator", password="op-secret-0123")
@@ -45,10 +53,14 @@ def test_acl_rejects_an_unauthorised_command_publisher(
         op_pub.put(b"from-operator")
         time.sleep(0.01)
     publish_estop(operator, keys, "operator")  # e-stop stays open to every authenticated peer
-    assert _wait(lambda: len(commands) >= 10 and len(estops) >= 1)
+    # moving the scene is the gateway's too
+    operator.declare_publisher(keys.task, **TASK_QOS).put(b'{"target_pos": [9, 9, 9]}')
+    gateway.declare_publisher(keys.task, **TASK_QOS).put(b'{"target_pos": [0.4, 0, 1]}')
+    assert _wait(lambda: len(commands) >= 10 and len(estops) >= 1 and len(tasks) >= 1)
     time.sleep(0.2)
     assert set(commands) == {b"from-gateway"}  # the operator's puts were dropped by the ACL
     assert len(commands) == 10 and len(estops) == 1
+    assert tasks == [b'{"target_pos": [0.4, 0, 1]}']
     for sub in subs:
         sub.undeclare()
 
