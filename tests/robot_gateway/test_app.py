@@ -91,6 +91,13 @@ def test_control_conflicts(client: TestClient) -> None:
     assert client.post("/v1/policies", json={"artifact_id": "job-7"}, headers=AUTH).status_code == 200
     response = client.post("/v1/control/start", headers=AUTH)
     assert response.status_code == 409 and "no fresh robot state" in response.json()["error"]["message"]
+    # a policy without a task interface: an empty body is the bodiless start, a target is refused
+    response = client.post("/v1/control/start", json={"command": {}}, headers=AUTH)
+    assert response.status_code == 409 and "no fresh robot state" in response.json()["error"]["message"]
+    response = client.post("/v1/control/start", json={"command": {"target_pos": [0.4, 0, 1]}}, headers=AUTH)
+    assert response.status_code == 422 and response.json()["error"]["field"] == "command.target_pos"
+    assert "takes no target" in response.json()["error"]["message"]
+    assert client.get("/v1/status").json()["mode"] == "idle"
     assert client.post("/v1/control/stop", headers=AUTH).json() == {"mode": "idle"}
     assert client.post("/v1/control/estop", headers=AUTH).json() == {"mode": "damping"}
     assert client.get("/v1/status").json()["safety_events"][-1]["kind"] == "estop"

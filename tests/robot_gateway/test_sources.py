@@ -138,3 +138,41 @@ def test_a_residual_policy_offsets_the_reference_next_frame(tmp_path: Path) -> N
         np.testing.assert_allclose(out.q[idx], expected, atol=1e-9)
         locked = np.setdiff1d(np.arange(len(robot.default_pos)), idx)
         np.testing.assert_allclose(out.q[locked], np.asarray(meta.default_joint_pos)[locked])
+
+
+def test_an_autonomous_policy_loads_without_a_reference_and_offsets_the_default_pose(tmp_path: Path) -> None:
+    from protos.policy import (
+        AUTONOMOUS_OBSERVATION,
+        REFERENCE_FILE,
+        PolicyMetadata,
+        build_rsl_rl_actor,
+        default_metadata,
+        export_rsl_rl_actor,
+    )
+    from protos.task_command import TaskCommandSpec
+
+    robot = g1()
+    raw = default_metadata(robot, task="punch").model_dump(by_alias=True) | {
+        "observation": [t.model_dump() for t in AUTONOMOUS_OBSERVATION],
+        "task_command": TaskCommandSpec(episode_s=0.04).model_dump(),  # 2 periods
+    }
+    meta = PolicyMetadata.parse(raw)
+    paths = export_rsl_rl_actor(build_rsl_rl_actor(meta, seed=2), meta, tmp_path, formats=("torchscript",))
+    assert not (tmp_path / REFERENCE_FILE).exists()
+    policy = load_policy(paths["torchscript"], robot, 50.0)
+    assert policy.reference is None and policy.meta.autonomous
+    source = PolicySource(policy)
+    np.testing.assert_allclose(source.initial_pose, meta.default_joint_pos)  # the ramp-in target
+    source.reset()
+    clock = dict(source.builder.layout)["clock"]
+    phases = []
+    for _ in range(3):
+        out = source.step(StateMsg(q=robot.default_pos.copy()))
+        expected = np.asarray(meta.default_joint_pos)
+        expected[meta.action_indices] += np.asarray(meta.action_scale) * source.last_action[:27]
+        np.testing.assert_allclose(out.q, expected)
+        phases.append(float(source.last_obs[clock][0]))
+    np.testing.assert_allclose(phases, [0.0, 0.5, 1.0], atol=1e-6)
+    source.reset()
+    source.step(StateMsg(q=robot.default_pos.copy()))
+    assert source.last_obs[clock][0] == 0.0
