@@ -129,3 +129,15 @@ def test_locked_waist_holds_the_torso_when_the_arms_swing_forward(sides: tuple[s
     assert sim.q[JOINT_NAMES.index("right_shoulder_pitch_joint")] < -0.9  # up (sagging ~0.3 rad)
     assert worst_q < 0.02 and worst_tilt < 0.02  # issue 16: locked, not a 0.1 rad spring
     np.testing.assert_array_equal(sim.state(1).tau_est[locked], 0.0)  # the lock, not a motor
+
+
+def test_a_task_command_places_the_punch_target() -> None:
+    sim = SimRobot("punch", harness=True)  # pelvis at (0, 0, 0.85), facing +x: world = start frame
+    sim.place_target(np.array([0.3, -0.2, 0.9]))
+    np.testing.assert_allclose(sim.object_pos, [0.45, 0.0, 1.0])  # applied by the physics step
+    sim.step(now_ns=0)
+    np.testing.assert_allclose(sim.object_pos, [0.3, -0.2, 0.9])
+    np.testing.assert_allclose(sim.state(1).object_pose, [0.3, -0.2, 0.05, 1, 0, 0, 0], atol=1e-9)
+    with pytest.raises(InvalidInput, match="no movable task object"):
+        SimRobot("none", harness=True).place_target(np.zeros(3))
+    assert SimRobot("none", harness=True).object_pos is None
