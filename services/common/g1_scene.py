@@ -4,11 +4,12 @@ One place for the facts that must not differ between where a policy is trained a
 run (issue 16): the model file, the physics rate, the locked waist, the actuators of the locked
 joints, contact friction and the mass properties of resized boxes.
 
-- **Physics rate**: :data:`PHYSICS_DT` (200 Hz, paper §III-C; mjlab's G1 uses 0.005 s).
-- **Locked waist**: on the real G1 in the 27-DoF mode waist roll and pitch are mechanically
-  locked (paper §III). Here each is held at 0 rad by a ``joint`` equality constraint
-  (``lock_<joint>``, active by default, :data:`LOCK_SOLREF` / :data:`LOCK_SOLIMP`), and its
-  actuator is given zero gain so no command drives it. The 29-joint ``qpos`` layout stays.
+- **Physics rate**: :data:`PHYSICS_DT` (200 Hz: DESIGN.md's RL facts; mjlab's G1 uses 0.005 s).
+- **Locked waist**: on the real G1 in the 27-DoF mode waist roll and pitch are locked (paper
+  §III-C "Action Space" and "Sim2Real Deployment"). Here each is held at 0 rad by a ``joint``
+  equality constraint (``lock_<joint>``, active by default, :data:`LOCK_SOLREF` /
+  :data:`LOCK_SOLIMP`), and its actuator is given zero gain so no command drives it. The
+  29-joint ``qpos`` layout stays.
   A ``mujoco.rollout`` control vector with ``mjSTATE_EQ_ACTIVE`` overwrites every equality's
   activation each step: it must carry ``model.eq_active0`` for the lock equalities
   (:func:`lock_equalities` lists their ids).
@@ -48,8 +49,8 @@ __all__ = [
 ]
 
 PHYSICS_DT = 0.005
-"""Physics (and PD) step of every G1 simulation, s: 200 Hz (paper §III-C "200 Hz physics";
-mjlab's G1 uses 0.005)."""
+"""Physics (and PD) step of every G1 simulation, s: 200 Hz (DESIGN.md, RL: "50 Hz, 200 Hz
+physics"; mjlab's G1 uses 0.005; the paper states no rate)."""
 PHYSICS_HZ = 1.0 / PHYSICS_DT
 """:data:`PHYSICS_DT` as a rate, Hz."""
 LOCK_SOLREF = (2.0 * PHYSICS_DT, 1.0)

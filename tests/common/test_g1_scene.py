@@ -13,7 +13,7 @@ from services.trainer.scene import build_scene_model
 
 
 def test_one_physics_rate_for_training_evaluation_and_the_sim_robot() -> None:
-    assert round(1.0 / PHYSICS_DT) == 200  # paper §III-C: 200 Hz physics
+    assert round(1.0 / PHYSICS_DT) == 200  # DESIGN.md: 200 Hz physics
     trainer = build_scene_model([], EnvConfig().physics_dt).model  # evaluation runs this env too
     sim = SimRobot("none", harness=True)
     assert trainer.opt.timestep == pytest.approx(PHYSICS_DT)
