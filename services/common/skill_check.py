@@ -42,7 +42,8 @@ class SkillOutcome:
     Attributes:
         samples: State samples seen while the skill ran.
         duration_s: Time covered, s.
-        upright: The pelvis tilt stayed under :data:`UPRIGHT_TILT_RAD` on every sample.
+        upright: There were samples and the pelvis tilt stayed under :data:`UPRIGHT_TILT_RAD` on
+            every one.
         max_tilt_rad: Largest tilt seen, rad.
         min_wrist_error_m: Smallest wrist-to-target distance inside the goal window, m (None: no
             sample in the window).
@@ -118,7 +119,7 @@ class SkillMonitor:
         return SkillOutcome(
             samples=self.samples,
             duration_s=self.t_last,
-            upright=self.max_tilt < UPRIGHT_TILT_RAD,
+            upright=self.samples > 0 and self.max_tilt < UPRIGHT_TILT_RAD,
             max_tilt_rad=self.max_tilt,
             min_wrist_error_m=err,
             success=err is not None and err**2 <= self.reach_sq_m2,

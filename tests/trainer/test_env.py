@@ -265,3 +265,31 @@ def test_a_failure_is_charged_to_the_bin_where_it_happened(bank: ReferenceBank) 
         assert env.sampler.bin_of(np.array([0]), np.array([5]))[0] not in grew
     finally:
         env.close()
+
+
+def test_autonomous_observation_is_the_gateways(bank: ReferenceBank) -> None:
+    """The paper's policy input: the env's noiseless observation = the gateway's builder (clock too)."""
+    env = G1TrackingEnv(make_task("punch"), bank, 3, EnvConfig(randomize=False))
+    try:
+        for _ in range(4):
+            env.step(torch.randn(3, 29) * 0.3)
+        obs = env.get_observations()["policy"].numpy()
+        src = env.sources()
+        meta = policy_metadata(env.task, env.env_cfg, bank)
+        assert meta.task_command is not None
+        for i in range(3):
+            clip_s = (int(bank.clip_len[env.clip[i]]) - 1) / 50.0
+            spec = meta.task_command.model_copy(update={"episode_s": clip_s})
+            builder = ObservationBuilder(meta.model_copy(update={"task_command": spec}))
+            builder.frame = int(env.frame[i])  # the clock of an episode started at frame 0
+            state = StateMsg(
+                q=src.q[i],
+                dq=src.dq[i],
+                imu_quat=src.imu_quat[i],
+                gyro=src.gyro[i],
+                hand_state=src.hand_state[i],
+                object_pose=src.object_pose[i],
+            )
+            np.testing.assert_allclose(builder.build(state, src.last_action[i]), obs[i], rtol=1e-5, atol=1e-5)
+    finally:
+        env.close()
