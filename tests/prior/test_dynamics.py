@@ -189,3 +189,29 @@ def test_on_a_real_g1_clip_the_ground_carries_the_weight() -> None:
     assert report.grounded.all()
     assert np.nanmedian(report.support_distance) > 0.0  # the CoP is mostly inside the feet
     assert 0.3 < report.share < 1.0  # and near their edge often (the box is not modelled)
+
+
+def test_the_cop_matches_the_simulators_contact_forces() -> None:
+    """The G1 in the floor scene, position actuators at the default pose, settles and tips forward:
+    the inverse-dynamics CoP of the recorded 20 fps clip is where MuJoCo's own contact forces act."""
+    model = emb.load_model("mjx", scene=True)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, "knees_bent"))
+    every = round(1.0 / (FPS * model.opt.timestep))
+    qpos, cops = [], []
+    for k in range(12 * every):
+        data.ctrl[:] = emb.g1().default_pos
+        mujoco.mj_step(model, data)
+        if k % every:
+            continue
+        F, M = np.zeros(3), np.zeros(3)
+        for i in range(data.ncon):
+            c, f6 = data.contact[i], np.zeros(6)
+            mujoco.mj_contactForce(model, data, i, f6)
+            fw = (1.0 if model.geom_bodyid[c.geom[0]] == 0 else -1.0) * (c.frame.reshape(3, 3).T @ f6[:3])
+            F, M = F + fw, M + np.cross(c.pos, fw)
+        qpos.append(data.qpos.copy())
+        cops.append(centre_of_pressure(F, M))
+    report = analyse(RobotTrajectory.from_qpos(np.array(qpos), FPS), DynamicsParams(smoothing_s=0.0))
+    err = np.linalg.norm(report.cop - np.array(cops), axis=1)[1:11]  # frame 0 has no past
+    assert err.max() < 0.01, err
