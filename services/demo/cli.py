@@ -48,6 +48,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stage", action="append", help="run only these stages (repeatable; default all)")
     p.set_defaults(func=_demo)
 
+    from services.common.cli_groups import subgroup
+
+    bench = subgroup(sub, "bench", "benchmarks: ours against a named reference, side by side")
+    b = bench.add_parser(
+        "skill-robot",
+        help="an autonomous policy on the sim robot through the gateway, N runs from task commands",
+        description=(
+            "Each run: a fresh gateway + MuJoCo sim robot on a private Zenoh port, the policy loaded, "
+            "POST /v1/control/start with a target drawn from the task's range (the appendix's, not "
+            "the training batch's); the punch and the posture are judged from the robot's own state "
+            "stream. Prints one JSON line per run and a summary line."
+        ),
+    )
+    b.add_argument("--policy", type=Path, required=True, help="policy artifact directory")
+    b.add_argument("--runs", type=int, default=10, help="runs (default 10)")
+    b.add_argument("--seed", type=int, default=0, help="seed of the target draws")
+    b.add_argument("--after-s", type=float, default=5.0, help="watch this long after the clip, s")
+    b.add_argument("--logs", type=Path, default=Path("runs/skill-robot"), help="log directory")
+    b.add_argument("--out", type=Path, help="also write the results JSON here")
+    b.set_defaults(func=_bench_skill_robot)
+
 
 def _urls(args: argparse.Namespace) -> dict[str, str]:
     from services.common.cli_up import PORTS, ports_from
@@ -139,4 +160,45 @@ def _demo(args: argparse.Namespace) -> int:
             print("[demo] stopping the stack it started", flush=True)
             _stop_stack(stack)
     print(f"[demo] report: {report}")
+    return 0
+
+
+def _bench_skill_robot(args: argparse.Namespace) -> int:
+    import json
+
+    from services.demo.robot_runs import RobotRunError, draw_targets, run_on_sim_robot
+
+    if args.runs <= 0:
+        raise InvalidInput("runs", f"must be > 0, got {args.runs}")
+    if not args.after_s >= 0:
+        raise InvalidInput("after_s", f"must be >= 0, got {args.after_s}")
+    if not args.policy.is_dir():
+        raise InvalidInput("policy", f"{args.policy} is not a policy directory")
+    results: list[dict[str, object]] = []
+    for k, target in enumerate(draw_targets(args.runs, seed=args.seed)):
+        xyz = [float(x) for x in target]
+        try:
+            record = run_on_sim_robot(
+                args.policy, xyz, args.logs / f"run-{k}", after_s=args.after_s
+            ).to_json()
+        except RobotRunError as exc:  # e.g. a target outside the trained range: refused, counted
+            record = {"target": xyz, "refused": str(exc), "outcome": {}, "status": {}}
+        results.append(record)
+        print(json.dumps({"run": k} | record), flush=True)
+    outs: list[dict] = [r["outcome"] for r in results if r["outcome"]]  # type: ignore[misc]
+    errors = [o["min_wrist_error_m"] for o in outs if o["min_wrist_error_m"] is not None]
+    statuses: list[dict] = [r["status"] for r in results]  # type: ignore[misc]
+    hz = [st["loop_hz"] for st in statuses if st.get("loop_hz")]
+    summary = {
+        "runs": len(results),
+        "refused": len(results) - len(outs),
+        "upright": sum(bool(o["upright"]) for o in outs),
+        "success": sum(bool(o["success"]) for o in outs),
+        "success_strict": sum(bool(o["success_strict"]) for o in outs),
+        "median_wrist_error_m": sorted(errors)[len(errors) // 2] if errors else None,
+        "loop_hz_mean": sum(hz) / len(hz) if hz else None,
+    }
+    print(json.dumps({"summary": summary}), flush=True)
+    if args.out is not None:
+        args.out.write_text(json.dumps({"summary": summary, "runs": results}, indent=2) + "\n")
     return 0

@@ -43,16 +43,18 @@ class DemoConfig:
     """PPO iterations."""
     rl_num_envs: int = 256
     """Parallel environments."""
-    goal_focus: float = 1.0
-    """Fraction of episodes started shortly before t_g."""
-    goal_lead_s: tuple[float, float] = (0.6, 1.5)
-    """Lead of those starts, s."""
+    goal_focus: float | None = None
+    """Fraction of episodes started shortly before t_g (None: the trainer's default, 0 — starts
+    are failure-adaptive over the whole clip)."""
+    goal_lead_s: tuple[float, float] | None = None
+    """Lead of those starts, s (None: the trainer's default)."""
     eval_envs: int = 100
     """Evaluation episodes (the paper's table uses 100)."""
-    eval_start_lead_s: float = 1.0
-    """Evaluation episodes start this long before t_g."""
-    robot_extra_s: float = 1.0
-    """Seconds the policy keeps running on the sim robot after its reference ends."""
+    eval_start_lead_s: float | None = None
+    """Evaluation episodes start this long before t_g (None: from the clip's first frame, as the
+    paper's table)."""
+    robot_extra_s: float = 5.0
+    """Seconds the sim robot is watched after the skill's clock ends (stays upright?)."""
     seed: int = 0
     """Seed of the batch, the training and the evaluation."""
     gif_fps: float = 12.5

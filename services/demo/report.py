@@ -214,11 +214,19 @@ def _policy_section(state: dict[str, Any]) -> str:
         out += f"<p>Evaluation: {ev['episodes']} randomised environments, one episode each, "
         out += f"started at {start}.</p>"
         out += _table(
-            ["Task", "Success Ratio ↑", "Control Error (m) ↓", "Terminated early", "Episodes"],
+            [
+                "Task",
+                "Success Ratio ↑",
+                "Strict (5 cm) ↑",
+                "Control Error (m) ↓",
+                "Terminated early",
+                "Episodes",
+            ],
             [
                 [
                     ev["task"],
                     ev["success_ratio"],
+                    ev.get("strict_success_ratio"),
                     ev.get("control_error_m"),
                     ev["terminated_ratio"],
                     ev["episodes"],
@@ -245,9 +253,27 @@ def _robot_section(state: dict[str, Any]) -> str:
         ["safety events", sum((st.get("safety_counts") or {}).values())],
     ]
     out = (
-        f"<p>The policy of <code>{_esc(data['policy'])}</code> loaded into a gateway over HTTP and run for "
-        f"{_num(data['run_s'], 1)} s on a MuJoCo sim robot over Zenoh.</p>"
+        f"<p>The autonomous policy of <code>{_esc(data['policy'])}</code> loaded into a gateway over "
+        f"HTTP, started with a task command and watched for {_num(data['run_s'], 1)} s on a MuJoCo sim "
+        "robot over Zenoh (no reference motion at run time).</p>"
     )
+    outcome, target = data.get("outcome"), data.get("target")
+    if outcome and target:
+        err = outcome.get("min_wrist_error_m")
+        out += _table(
+            ["task command and outcome (from the robot's state stream)", "value"],
+            [
+                [
+                    "punch target (start frame, m; drawn from the task's range)",
+                    ", ".join(f"{x:.3f}" for x in target),
+                ],
+                ["wrist-to-target distance in the goal window (m)", err],
+                ["punch landed (paper: d² ≤ 0.05 m²)", "yes" if outcome.get("success") else "no"],
+                ["within 5 cm", "yes" if outcome.get("success_strict") else "no"],
+                ["upright the whole time", "yes" if outcome.get("upright") else "no"],
+                ["largest pelvis tilt (°)", round(float(outcome.get("max_tilt_rad", 0.0)) * 57.2958, 1)],
+            ],
+        )
     out += _table(["gateway", "value"], rows)
     out += _gif(data.get("sim_gif"), "the policy on the sim robot, through the gateway")
     return out

@@ -34,7 +34,14 @@ from protos.policy import METADATA_FILES, PolicyMetadata
 from protos.robot import RobotKeys, decode_state
 from services.common.skill_check import SkillMonitor
 
-__all__ = ["PUNCH_TARGET_RANGE", "RunResult", "draw_targets", "run_on_sim_robot"]
+__all__ = [
+    "PUNCH_TARGET_RANGE",
+    "RobotRunError",
+    "RunResult",
+    "draw_targets",
+    "run_on_sim_robot",
+    "trained_ranges",
+]
 
 PUNCH_TARGET_RANGE: tuple[tuple[float, float], ...] = ((0.45, 0.55), (-0.2, 0.1), (0.95, 1.1))
 """The Punch target range of the paper's appendix (x, y, z in the start frame, m): the prior's
@@ -67,6 +74,14 @@ def draw_targets(
     return lo + rng.random((n, 3)) * (hi - lo)
 
 
+def trained_ranges(policy_dir: Path) -> tuple[tuple[float, float], ...] | None:
+    """The policy's declared target range (its ``task_command``), or None without one."""
+    spec = _metadata(policy_dir).task_command
+    if spec is None or spec.target_lower is None or spec.target_upper is None:
+        return None
+    return tuple((lo, hi) for lo, hi in zip(spec.target_lower, spec.target_upper, strict=True))
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -95,6 +110,7 @@ def run_on_sim_robot(
     after_s: float = 5.0,
     video: Path | None = None,
     window_s: float = 0.5,
+    load: dict[str, Any] | None = None,
 ) -> RunResult:
     """One run of an autonomous policy on a fresh sim robot, commanded with ``target``.
 
@@ -107,6 +123,8 @@ def run_on_sim_robot(
         after_s: How long to keep watching after the skill's clock reaches its end, s.
         video: Render the sim robot's run into this ``.gif``.
         window_s: Half-width of the goal window, s (the trainer task's).
+        load: Body of ``POST /v1/policies`` (default ``{"path": policy_dir}``; a trainer job's
+            artifact: ``{"artifact_id": ...}``).
 
     Raises:
         RobotRunError: A process died or the gateway refused the policy or the command.
@@ -118,20 +136,20 @@ def run_on_sim_robot(
     zport, gport = _free_port(), _free_port()
     robot_id = f"run-{os.getpid()}-{zport}"
     env = dict(os.environ) | ({"DREAMCTL_HOME": str(home)} if home else {})
+    if load is None:  # the gateway reads user-named paths only under its data roots: add this one
+        roots = [r for r in env.get("DREAMCTL_DATA_ROOTS", "").split(":") if r]
+        if not roots:
+            roots = [str(Path(env.get("DREAMCTL_HOME", Path.home() / ".dreamctl")) / "data")]
+        env["DREAMCTL_DATA_ROOTS"] = ":".join([*roots, str(policy_dir.resolve().parent)])
     base = [sys.executable, "-m", "services.cli"]
     gw_cmd = [*base, "gateway", "run", "--robot-id", robot_id, "--listen", f"tcp/127.0.0.1:{zport}"]
     gw_cmd += ["--host", "127.0.0.1", "--port", str(gport)]
     sim_cmd = [*base, "sim-robot", "--robot-id", robot_id, "--task", meta.task]
-    sim_cmd += ["--connect", f"tcp/127.0.0.1:{zport}", "--hold-s", "2.0"]
+    mport = _free_port()  # our own listener: Zenoh peers do not forward through the gateway
+    sim_cmd += ["--connect", f"tcp/127.0.0.1:{zport}", "--connect", f"tcp/127.0.0.1:{mport}"]
+    sim_cmd += ["--hold-s", "2.0"]
     if video is not None:
         sim_cmd += ["--video", str(video)]
-    log_dir.mkdir(parents=True, exist_ok=True)
-    logs = {n: (log_dir / f"{n}.log").open("wb") for n in ("gateway", "sim_robot")}
-    procs = {"gateway": subprocess.Popen(gw_cmd, env=env, stdout=logs["gateway"], stderr=subprocess.STDOUT)}
-    time.sleep(1.0)
-    procs["sim_robot"] = subprocess.Popen(
-        sim_cmd, env=env, stdout=logs["sim_robot"], stderr=subprocess.STDOUT
-    )
     monitor = SkillMonitor(goal_time_s=spec.goal_time_s or 0.0, window_s=window_s)
     lock = threading.Lock()
     t0: list[float] = []
@@ -145,15 +163,23 @@ def run_on_sim_robot(
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("peer"))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{zport}"]))
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{mport}"]))
     session = zenoh.open(conf)
     sub = session.declare_subscriber(RobotKeys(robot_id).state, on_state)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    logs = {n: (log_dir / f"{n}.log").open("wb") for n in ("gateway", "sim_robot")}
+    procs = {"gateway": subprocess.Popen(gw_cmd, env=env, stdout=logs["gateway"], stderr=subprocess.STDOUT)}
+    time.sleep(1.0)
+    procs["sim_robot"] = subprocess.Popen(
+        sim_cmd, env=env, stdout=logs["sim_robot"], stderr=subprocess.STDOUT
+    )
     status: dict[str, Any] = {}
     try:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         with httpx.Client(base_url=f"http://127.0.0.1:{gport}", headers=headers, timeout=30.0) as http:
             _wait_healthy(http, procs, log_dir, 120.0)
-            _check(http.post("/v1/policies", json={"path": str(policy_dir)}), "POST /v1/policies")
+            body = load or {"path": str(policy_dir)}
+            _check(http.post("/v1/policies", json=body), "POST /v1/policies")
             deadline = time.monotonic() + 60.0
             while True:  # the loop needs fresh state from the sim robot before it starts
                 resp = http.post("/v1/control/start", json={"command": {"target_pos": list(target)}})

@@ -13,11 +13,8 @@ from __future__ import annotations
 import io
 import json
 import logging
-import os
-import signal
 import socket
 import subprocess
-import sys
 import time
 import zipfile
 from collections.abc import Callable
@@ -31,6 +28,13 @@ from protos.api_prior import batch_item_trajectory
 from protos.errors import InvalidInput
 from protos.trajectory import RobotTrajectory
 from services.demo.config import DemoConfig
+from services.demo.robot_runs import (
+    PUNCH_TARGET_RANGE,
+    RobotRunError,
+    draw_targets,
+    run_on_sim_robot,
+    trained_ranges,
+)
 
 __all__ = ["STAGES", "DemoError", "DemoRun", "Endpoints"]
 
@@ -278,12 +282,15 @@ class DemoRun:
             "num_envs": cfg.rl_num_envs,
             "seed": cfg.seed,
             "job_id": jid,
-            "goal_focus": cfg.goal_focus,
-            "goal_lead_s": list(cfg.goal_lead_s),
             "eval_envs": cfg.eval_envs,
-            "eval_start_lead_s": cfg.eval_start_lead_s,
             "video": True,
         }
+        if cfg.goal_focus is not None:
+            body["goal_focus"] = cfg.goal_focus
+        if cfg.goal_lead_s is not None:
+            body["goal_lead_s"] = list(cfg.goal_lead_s)
+        if cfg.eval_start_lead_s is not None:
+            body["eval_start_lead_s"] = cfg.eval_start_lead_s
         with self.ep.client(self.ep.trainer) as http:
             _check(http.post("/v1/jobs", json=body), "POST /v1/jobs")
 
@@ -317,80 +324,49 @@ class DemoRun:
         }
 
     def robot(self) -> dict[str, Any]:
-        """Run the policy on a MuJoCo sim robot through a gateway (HTTP control, Zenoh I/O)."""
+        """Run the autonomous policy on a MuJoCo sim robot through a gateway, from a task command.
+
+        The command's target is drawn from the task's range, not taken from the training batch;
+        the outcome (did the punch land, did the robot stay upright) is measured from the robot's
+        own state stream (``services.demo.robot_runs``).
+        """
         jid = (self.stage("policy") or self.policy())["id"]
-        reference = RobotTrajectory.load(self.dir / "policy" / "reference.npz")
-        run_s = reference.num_frames / reference.fps + self.cfg.robot_extra_s
-        zport, gport = _free_port(), _free_port()
-        robot_id = f"demo-{self.run_id}"[:32].replace(".", "-").replace("_", "-")
-        env = os.environ | {"DREAMCTL_HOME": str(self.home)}
-        base = [sys.executable, "-m", "services.cli"]
+        trained = trained_ranges(self.dir / "policy") or PUNCH_TARGET_RANGE
+        both = tuple(
+            (max(a[0], b[0]), min(a[1], b[1])) for a, b in zip(PUNCH_TARGET_RANGE, trained, strict=True)
+        )
+        if any(lo > hi for lo, hi in both):  # a batch far from the appendix's range (the smoke preset)
+            both = trained
+        target = [float(x) for x in draw_targets(1, seed=self.cfg.seed + 1000, ranges=both)[0]]
         gif = self.dir / "sim_robot.gif"
         gif.unlink(missing_ok=True)
-        # wired as `dreamctl up` wires them: the gateway listens, the sim robot connects (and retries)
-        gw_cmd = [*base, "gateway", "run", "--robot-id", robot_id, "--listen", f"tcp/127.0.0.1:{zport}"]
-        gw_cmd += ["--host", "127.0.0.1", "--port", str(gport)]
-        sim_cmd = [*base, "sim-robot", "--robot-id", robot_id, "--task", self.cfg.task]
-        sim_cmd += [
-            "--connect",
-            f"tcp/127.0.0.1:{zport}",
-            "--video",
-            str(gif),
-            "--video-fps",
-            str(self.cfg.gif_fps),
-        ]
-        sim_cmd += ["--hold-s", "2.0"]  # a gantry let go as the gateway's 2 s ramp-in ends
-        logs = {name: (self.dir / f"{name}.log").open("wb") for name in ("sim_robot", "gateway")}
-        out = subprocess.STDOUT
-        procs = {"gateway": subprocess.Popen(gw_cmd, env=env, stdout=logs["gateway"], stderr=out)}
-        time.sleep(1.0)
-        procs["sim_robot"] = subprocess.Popen(sim_cmd, env=env, stdout=logs["sim_robot"], stderr=out)
-        status: dict[str, Any] = {}
+        self.say(f"robot: punch target {[round(x, 3) for x in target]} (drawn from the task's range)")
         try:
-            with httpx.Client(
-                base_url=f"http://127.0.0.1:{gport}",
-                headers={"Authorization": f"Bearer {self.ep.token}"} if self.ep.token else {},
-                timeout=30.0,
-            ) as http:
-                self._wait_healthy(http, procs, 120.0)
-                info = _check(http.post("/v1/policies", json={"artifact_id": jid}), "POST /v1/policies")
-                self.say(f"robot: gateway loaded {info.get('task')} policy ({info.get('runtime', '')})")
-                deadline = time.monotonic() + 60.0
-                while True:  # the loop needs fresh state from the sim robot before it starts
-                    resp = http.post("/v1/control/start")
-                    if resp.status_code == 200:
-                        break
-                    if resp.status_code != 409 or time.monotonic() > deadline:
-                        _check(resp, "POST /v1/control/start")
-                    time.sleep(0.5)
-                end = time.monotonic() + 2.0 + run_s  # ramp-in, then the reference
-                while time.monotonic() < end:
-                    status = _check(http.get("/v1/status"), "GET /v1/status")
-                    self.say(
-                        f"robot: {status['mode']} ticks {status['ticks']} loop {status['loop_hz']:.1f} Hz"
-                    )
-                    time.sleep(min(2.0, max(0.1, end - time.monotonic())))
-                status = _check(http.get("/v1/status"), "GET /v1/status")
-                _check(http.post("/v1/control/stop"), "POST /v1/control/stop")
-                time.sleep(1.5)  # ramp-out
-        finally:
-            for name in ("gateway", "sim_robot"):
-                proc = procs.get(name)
-                if proc is not None and proc.poll() is None:
-                    proc.send_signal(signal.SIGTERM)
-            for name, proc in procs.items():
-                try:
-                    proc.wait(timeout=600 if name == "sim_robot" else 30)  # the GIF renders at exit
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-            for f in logs.values():
-                f.close()
-        if not status:
-            raise DemoError("the gateway never reported a status")
+            result = run_on_sim_robot(
+                self.dir / "policy",
+                target,
+                self.dir,
+                home=self.home,
+                token=self.ep.token,
+                after_s=self.cfg.robot_extra_s,
+                video=gif,
+                load={"artifact_id": jid},
+            )
+        except RobotRunError as exc:
+            raise DemoError(str(exc)) from None
+        out = result.outcome
+        err = out["min_wrist_error_m"]
+        self.say(
+            f"robot: punch {'landed' if out['success'] else 'missed'} "
+            f"(wrist error {'–' if err is None else f'{err:.3f} m'}), "
+            f"{'upright' if out['upright'] else 'fell'} over {out['covered_s']:.1f} s"
+        )
         return {
             "policy": jid,
-            "run_s": run_s,
-            "status": status,
+            "run_s": out["covered_s"],
+            "target": result.target,
+            "outcome": out,
+            "status": result.status,
             "sim_gif": gif.name if gif.is_file() else None,
         }
 

@@ -98,15 +98,22 @@ def test_smoke_demo_runs_every_stage_through_the_services_and_resumes(tmp_path: 
     policy = stages["policy"]["data"]
     assert policy["status"]["iteration"] == 1 and len(policy["curve"]["points"]) == 2
     assert policy["evaluation"]["episodes"] == 2
-    robot = stages["robot"]["data"]["status"]
+    robot_stage = stages["robot"]["data"]
+    robot = robot_stage["status"]
     assert robot["ticks"] > 50 and robot["commands_sent"] > 50 and robot["policy"]
+    # an autonomous policy, started with a task command; judged from the robot's state stream
+    assert robot["task_command"]["target_pos"] == robot_stage["target"]
+    assert not (run / "policy" / "reference.npz").exists()
+    outcome = robot_stage["outcome"]
+    assert outcome["samples"] > 100 and isinstance(outcome["upright"], bool)
+    assert isinstance(outcome["success"], bool)
     for gif in ("reference.gif", "policy_eval.gif", "sim_robot.gif"):
         assert (run / gif).read_bytes()[:6] in (b"GIF87a", b"GIF89a"), gif
     page = (run / "report.html").read_text()
     assert "has not run yet" not in page and page.count("<svg") >= 3
     for gif in ("reference.gif", "policy_eval.gif", "sim_robot.gif"):
         assert f'src="{gif}"' in page
-    assert "Success Ratio" in page and "acceptance rate" in page
+    assert "Success Ratio" in page and "acceptance rate" in page and "punch target" in page
 
     second = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert second.returncode == 0, second.stderr[-4000:]
