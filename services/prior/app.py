@@ -3,7 +3,8 @@
 ``GET /v1/models``, ``GET /v1/tasks[/{name}]``, ``POST /v1/samples`` (dynamic batching,
 ``services.prior.batcher``), ``POST /v1/batches``, ``GET /v1/batches/{id}`` and
 ``GET /v1/batches/{id}/trajectories``, ``POST /v1/trainings``, ``GET`` and ``DELETE
-/v1/trainings/{id}``. Schemas: ``protos.api_prior``; batch work is done by ``dreamctl prior worker``
+/v1/trainings/{id}``; ``GET /v1/robot[/meshes/{file}]`` (the G1 the page draws,
+``services.prior.web``). Schemas: ``protos.api_prior``; batch work is done by ``dreamctl prior worker``
 processes and trainings by ``dreamctl prior train-worker`` processes: this process only talks to
 Redis and the store for them. A model a training commits is served by id at once.
 """
@@ -63,7 +64,7 @@ from services.prior.serving import (
 )
 from services.prior.tasks import TASKS, TaskTemplate
 from services.prior.trainings import TrainingConflict, TrainingsService
-from services.prior.web import mount_web
+from services.prior.web import mount_web, robot_router
 
 __all__ = ["create_app", "router"]
 
@@ -417,7 +418,7 @@ def create_app(settings: PriorSettings | None = None) -> FastAPI:
         import torch
 
         torch.set_num_threads(settings.torch_threads)
-    app = create_service_app("prior", settings, [router], readiness=ready, lifespan=lifespan)
+    app = create_service_app("prior", settings, [router, robot_router], readiness=ready, lifespan=lifespan)
     mount_web(app)
     app.state.registry = registry
     app.state.prior_metrics = _metrics(app)
