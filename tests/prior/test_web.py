@@ -2,7 +2,9 @@
 
 A real uvicorn server (tiny checkpoint, real sampling and F_post, embedded Redis) serves the page;
 ``services/prior/web/e2e.mjs`` (playwright-core driving Debian's Chromium) types a prompt, places a
-constraint, clicks Sample, waits for the 3D view and takes a screenshot. Setup installs Debian's
+constraint, clicks Sample, waits for the 3D view and the G1's meshes and takes a screenshot; it reads
+back the pixels the meshes cover and link positions at chosen frames and while the animation plays,
+which must equal MuJoCo's forward kinematics of the returned trajectory. Setup installs Debian's
 ``chromium`` when it is missing (apt, as root) and the page's npm packages when they are missing.
 """
 
@@ -21,11 +23,15 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
+import mujoco
+import numpy as np
 import pytest
 import uvicorn
 
+from protos.embodiment import JOINT_NAMES, load_model
 from services.common.redis_server import ensure_embedded, stop_embedded
 from services.prior.app import create_app
+from services.prior.robot_model import g1_robot
 from services.prior.web import THREE_DIR, WEB_DIR
 from tests.prior.server_env import settings_for
 
@@ -94,12 +100,27 @@ def _png_size_and_colours(path: Path) -> tuple[int, int, int]:
     return w, h, len(colours)
 
 
+def _mujoco_link_positions(trajectory: dict, frame: int, links: list[str]) -> dict[str, np.ndarray]:
+    """World positions of ``links`` at ``frame`` of a trajectory (JSON arrays), by ``mj_kinematics``."""
+    model = load_model("mesh")
+    data = mujoco.MjData(model)
+    data.qpos[:3] = trajectory["root_pos"][frame]
+    data.qpos[3:7] = trajectory["root_quat"][frame]
+    for i, name in enumerate(JOINT_NAMES):
+        data.qpos[model.joint(name).qposadr[0]] = trajectory["joint_pos"][frame][i]
+    mujoco.mj_kinematics(model, data)
+    return {n: data.body(n).xpos.copy() for n in links}
+
+
 def test_page_is_served_with_its_config_and_three_js(server_url: str) -> None:
     http = httpx.Client(timeout=60.0)  # the suite shares 2 cores with servers and workers
     page = http.get(server_url + "/")
     assert page.status_code == 200 and "dreamctl prior" in page.text
     assert '"right_wrist"' in page.text and "__DREAMCTL_CONFIG__" not in page.text
     assert http.get(server_url + "/static/web/app.js").status_code == 200
+    assert http.get(server_url + "/static/web/robot.js").status_code == 200
+    loader = http.get(server_url + "/static/three/examples/jsm/loaders/STLLoader.js")
+    assert loader.status_code == 200 and "class STLLoader" in loader.text
     three = http.get(server_url + "/static/three/build/three.module.js")
     assert three.status_code == 200 and "three.core.js" in three.text
     assert http.get(server_url + "/static/web/../../app.py").status_code == 404
@@ -125,3 +146,43 @@ def test_prompt_in_headless_chromium_renders_a_trajectory(server_url: str, tmp_p
     assert not [line for line in result["logs"] if line.startswith("pageerror")], result["logs"]
     w, h, colours = _png_size_and_colours(shot)
     assert (w, h) == (1280, 800) and colours > 20  # a drawn page, not a blank one
+
+    # The target's label carries the robot-measured error when the server sent one, else the decoded.
+    (err,) = result["constraintErrors"]
+    source = "robot" if err.get("robot_mean_m") is not None else "decoded"
+    assert len(result["labels"]) == 1 and result["labels"][0].startswith("right_wrist "), result["labels"]
+    assert result["labels"][0].endswith(f" cm ({source})"), result["labels"]
+
+    # The robot's meshes are loaded and drawn: every mesh of the description has vertices, and the
+    # meshes cover a robot-sized patch of the canvas at frame 0.
+    assert result["robotState"] == "loaded"
+    robot = result["robot"]
+    n_meshes = sum(len(b.meshes) for b in g1_robot().description.bodies)
+    assert robot["meshes"] == robot["meshesWithVertices"] == n_meshes == 35
+    assert robot["visible"] is True
+    cw, ch = robot["canvas"]
+    x0, y0, x1, y1 = robot["bbox"]
+    assert robot["covered"] > 2000, robot["covered"]
+    assert 0 <= x0 < x1 < cw and 0 <= y0 < y1 < ch and y1 - y0 > 100, robot["bbox"]
+
+    # Links sit where MuJoCo's FK of the returned trajectory puts them, and move as frames change.
+    traj = robot["trajectory"]
+    links = list(robot["frames"]["0"])
+    seen = dict(robot["frames"])
+    seen[str(robot["playA"]["frame"])] = robot["playA"]["links"]
+    seen[str(robot["playB"]["frame"])] = robot["playB"]["links"]
+    for frame, got in seen.items():
+        want = _mujoco_link_positions(traj, int(frame), links)
+        for n in links:
+            np.testing.assert_allclose(got[n], want[n], atol=1e-4, err_msg=f"{n} at frame {frame}")
+    last = str(len(traj["joint_pos"]) - 1)
+    wrist = "right_wrist_yaw_link"
+    assert np.linalg.norm(np.subtract(robot["frames"]["0"][wrist], robot["frames"][last][wrist])) > 1e-3
+    assert robot["playA"]["frame"] != robot["playB"]["frame"], (
+        robot["playA"]["frame"],
+        robot["playB"]["frame"],
+    )
+    moved = [
+        np.linalg.norm(np.subtract(robot["playA"]["links"][n], robot["playB"]["links"][n])) for n in links
+    ]
+    assert max(moved) > 1e-4, moved

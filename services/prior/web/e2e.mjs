@@ -1,10 +1,77 @@
 // Headless end-to-end check of the prior page (tests/prior/test_web.py runs it):
 //   node e2e.mjs URL SCREENSHOT.png [CHROMIUM]
 // Types a prompt, places one constraint, clicks Sample, waits for the 3D view to render the
-// result, takes a screenshot, and prints one JSON line with what the page showed.
+// result and the robot's meshes to load, takes a screenshot, and prints one JSON line with what
+// the page showed: verdicts, target labels, the robot's mesh count, the pixels its meshes cover,
+// and link positions (MuJoCo world frame) at chosen frames and while the animation plays.
 import { chromium } from "playwright-core";
 
 const [url, shot, exe = "/usr/bin/chromium"] = process.argv.slice(2);
+
+// Runs in the page (window.dreamctl, app.js): what the robot looks like and how it moves.
+async function ROBOT_CHECKS(links) {
+  const d = window.dreamctl;
+  const robot = d.state.robot;
+  if (!robot) return null;
+  const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+  const positions = () => Object.fromEntries(links.map((n) => [n, robot.linkPosition(n)]));
+  const canvas = d.renderer.domElement;
+  const grab = () => {
+    d.render();
+    const c = document.createElement("canvas");
+    c.width = canvas.width;
+    c.height = canvas.height;
+    const ctx = c.getContext("2d");
+    ctx.drawImage(canvas, 0, 0);
+    return ctx.getImageData(0, 0, c.width, c.height).data;
+  };
+  // Pixels the meshes cover at frame 0: the frame drawn with the robot minus the frame without it
+  // (keypoints and targets hidden, so only the meshes differ), and their bounding box.
+  const show = (id, on) => { document.getElementById(id).checked = on; };
+  show("show-keypoints", false);
+  show("show-targets", false);
+  d.applyVisibility();
+  d.showFrame(0);
+  const withRobot = grab();
+  robot.world.visible = false;
+  const without = grab();
+  robot.world.visible = true;
+  let covered = 0, x0 = canvas.width, y0 = canvas.height, x1 = -1, y1 = -1;
+  for (let i = 0; i < withRobot.length; i += 4) {
+    const diff = Math.abs(withRobot[i] - without[i]) + Math.abs(withRobot[i + 1] - without[i + 1])
+      + Math.abs(withRobot[i + 2] - without[i + 2]);
+    if (diff > 24) {
+      covered += 1;
+      const x = (i / 4) % canvas.width, y = Math.floor(i / 4 / canvas.width);
+      x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y);
+    }
+  }
+  show("show-targets", true);
+  d.applyVisibility();
+  const last = d.state.frames - 1;
+  const first = positions();
+  d.showFrame(last);
+  const end = positions();
+  // Play: two readings 600 ms apart, each with the frame it showed.
+  document.getElementById("play").click();
+  await sleep(100);
+  const playA = { frame: d.state.frame, links: positions() };
+  await sleep(600);
+  const playB = { frame: d.state.frame, links: positions() };
+  const t = d.state.result.sample.trajectory;
+  return {
+    meshes: robot.meshes.length,
+    meshesWithVertices: robot.meshes.filter((m) => m.geometry.attributes.position.count > 0).length,
+    visible: robot.world.visible,
+    canvas: [canvas.width, canvas.height],
+    covered,
+    bbox: [x0, y0, x1, y1],
+    frames: { 0: first, [last]: end },
+    playA,
+    playB,
+    trajectory: { root_pos: t.root_pos, root_quat: t.root_quat, joint_pos: t.joint_pos },
+  };
+}
 const browser = await chromium.launch({
   executablePath: exe,
   args: ["--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
@@ -30,15 +97,21 @@ try {
   await inputs.nth(3).fill("1.0");
   await page.click("#sample");
   await page.waitForSelector("body[data-state=rendered], body[data-state=error]", { timeout: 180000 });
+  await page.waitForSelector("body[data-robot=loaded], body[data-robot=error]", { timeout: 180000 });
   await page.waitForTimeout(500);  // a few animation frames
   await page.screenshot({ path: shot });
+  const robot = await page.evaluate(ROBOT_CHECKS, ["pelvis", "torso_link", "right_wrist_yaw_link", "left_ankle_roll_link"]);
   const out = await page.evaluate(() => ({
     state: document.body.dataset.state,
     frames: Number(document.body.dataset.frames || 0),
     status: document.getElementById("status").textContent,
     verdicts: [...document.querySelectorAll("#verdicts li")].map((li) => li.textContent),
     download: !document.getElementById("download").disabled,
+    robotState: document.body.dataset.robot,
+    labels: [...document.querySelectorAll(".target-label")].map((e) => e.textContent),
+    constraintErrors: window.dreamctl.state.result.sample.constraint_errors,
   }));
+  out.robot = robot;
   out.logs = logs;
   console.log(JSON.stringify(out));
   if (out.state !== "rendered") code = 1;

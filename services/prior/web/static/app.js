@@ -1,12 +1,15 @@
-// The prior server's page: prompt + constraints → POST /v1/samples → the G1 keypoints in 3D.
+// The prior server's page: prompt + constraints → POST /v1/samples → the G1 moving in 3D.
 // Facts (keypoint names, skeleton tree, frame rate, limits) come from the server in
-// #dreamctl-config, which renders them from protos; nothing here restates them.
+// #dreamctl-config, which renders them from protos; the robot's tree and meshes come from
+// GET /v1/robot (robot.js); nothing here restates them.
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+import { CSS2DObject, CSS2DRenderer } from "three/addons/renderers/CSS2DRenderer.js";
+import { loadRobot } from "./robot.js";
 
 const CONFIG = JSON.parse(document.getElementById("dreamctl-config").textContent);
 const $ = (id) => document.getElementById(id);
-const state = { result: null, frame: 0, playing: true, frames: 0, last: 0 };
+const state = { result: null, frame: 0, playing: true, frames: 0, last: 0, robot: null };
 
 // ---------------------------------------------------------------- frames
 // Robot start frame is z up (x forward, y left); three.js is y up: (x, y, z) → (x, z, −y).
@@ -116,14 +119,17 @@ function showResult(data, constraints) {
     list.append(li);
   };
   item(`constraint error ${(s.constraint_error_m * 100).toFixed(1)} cm (decoded keypoints)`);
+  if (s.robot_constraint_error_m != null) {
+    item(`constraint error ${(s.robot_constraint_error_m * 100).toFixed(1)} cm (robot, after F_post)`);
+  }
   if (s.f_post_error_m != null) item(`F_post tracking error ${(s.f_post_error_m * 100).toFixed(1)} cm`);
   for (const f of s.filters) item(`${f.name}: ${f.reason}`, f.passed);
   item(`sampled in ${data.timings.total_s.toFixed(2)} s (${data.timings.batch_samples} samples in the pass)`);
-  showMotion(s.keypoints, constraints);
+  showMotion(s, constraints);
   $("download").disabled = !s.trajectory;
   setStatus(`${data.samples.length} sample(s), ${data.num_frames} frames, model ${data.model}`);
   document.body.dataset.state = "rendered";
-  document.body.dataset.frames = String(s.keypoints.length);
+  document.body.dataset.frames = String(state.frames);
 }
 
 function download() {
@@ -144,9 +150,15 @@ const camera = new THREE.PerspectiveCamera(45, 1, 0.01, 100);
 camera.position.set(2.2, 1.6, 2.6);
 const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
 $("canvas").append(renderer.domElement);
+const labels = new CSS2DRenderer();
+labels.domElement.className = "labels";
+$("canvas").append(labels.domElement);
 const controls = new OrbitControls(camera, renderer.domElement);
 controls.target.set(0, 0.7, 0);
 scene.add(new THREE.HemisphereLight(0xffffff, 0x8899aa, 2.5));
+const sun = new THREE.DirectionalLight(0xffffff, 1.5);
+sun.position.set(2, 4, 3);
+scene.add(sun);
 scene.add(new THREE.GridHelper(6, 24, 0x99a0aa, 0xd0d4da));
 scene.add(new THREE.AxesHelper(0.3));
 
@@ -165,31 +177,74 @@ const bones = new THREE.LineSegments(boneGeom, new THREE.LineBasicMaterial({ col
 scene.add(bones);
 let targets = [];
 
-function showMotion(keypoints, constraints) {
-  for (const t of targets) scene.remove(t);
-  targets = constraints.map((c) => {
+// The robot-measured error of constraint i, m, when the response carries one (the G1's own
+// keypoint after F_post); otherwise the decoded keypoints' error, labelled so.
+function constraintError(sample, i) {
+  const e = (sample.constraint_errors || []).find((c) => c.index === i);
+  if (!e) return null;
+  if (e.robot_mean_m != null) return { m: e.robot_mean_m, source: "robot" };
+  return { m: e.mean_m, source: "decoded" };
+}
+
+function targetLabel(c, err) {
+  const div = document.createElement("div");
+  div.className = "target-label";
+  div.textContent = err ? `${c.keypoint} ${(err.m * 100).toFixed(1)} cm (${err.source})` : c.keypoint;
+  return new CSS2DObject(div);
+}
+
+function showMotion(sample, constraints) {
+  for (const t of targets) {
+    t.traverse((o) => o.element && o.element.remove());
+    scene.remove(t);
+  }
+  targets = constraints.map((c, i) => {
     const m = new THREE.Mesh(new THREE.SphereGeometry(0.04, 16, 10), targetMat);
+    m.name = `target ${i}`;
     m.position.copy(toThree(c.xyz));
+    const label = targetLabel(c, constraintError(sample, i));
+    label.position.set(0, 0.07, 0);
+    m.add(label);
     scene.add(m);
     return m;
   });
-  state.frames = keypoints.length;
+  const traj = sample.trajectory;
+  state.frames = traj ? traj.joint_pos.length : sample.keypoints.length;
   state.frame = 0;
-  $("timeline").max = String(keypoints.length - 1);
-  joints.forEach((j) => (j.visible = true));
+  $("timeline").max = String(state.frames - 1);
+  applyVisibility();
   pose(0);
 }
 
+function applyVisibility() {
+  const s = state.result && state.result.sample;
+  const showKeypoints = Boolean(s && s.keypoints && $("show-keypoints").checked);
+  joints.forEach((j) => (j.visible = showKeypoints));
+  bones.visible = showKeypoints;
+  for (const t of targets) {
+    t.visible = $("show-targets").checked;
+    t.traverse((o) => o.element && (o.element.style.display = t.visible ? "" : "none"));
+  }
+  if (state.robot) state.robot.world.visible = Boolean(s && s.trajectory && $("show-robot").checked);
+}
+
 function pose(f) {
-  const kp = state.result.sample.keypoints[f];
-  kp.forEach((p, k) => joints[k].position.copy(toThree(p)));
-  const arr = boneGeom.attributes.position.array;
-  bonePairs.forEach(([p, k], i) => {
-    const a = toThree(kp[p]);
-    const b = toThree(kp[k]);
-    arr.set([a.x, a.y, a.z, b.x, b.y, b.z], i * 6);
-  });
-  boneGeom.attributes.position.needsUpdate = true;
+  const s = state.result.sample;
+  if (s.keypoints) {
+    const kp = s.keypoints[Math.min(f, s.keypoints.length - 1)];
+    kp.forEach((p, k) => joints[k].position.copy(toThree(p)));
+    const arr = boneGeom.attributes.position.array;
+    bonePairs.forEach(([p, k], i) => {
+      const a = toThree(kp[p]);
+      const b = toThree(kp[k]);
+      arr.set([a.x, a.y, a.z, b.x, b.y, b.z], i * 6);
+    });
+    boneGeom.attributes.position.needsUpdate = true;
+  }
+  if (state.robot && s.trajectory) {
+    const t = s.trajectory;
+    state.robot.setPose(t.root_pos[f], t.root_quat[f], t.joint_pos[f]);
+  }
   $("timeline").value = String(f);
   $("frame-label").textContent = `frame ${f} (${(f / CONFIG.fps).toFixed(2)} s)`;
 }
@@ -197,6 +252,7 @@ function pose(f) {
 function resize() {
   const el = $("canvas");
   renderer.setSize(el.clientWidth, el.clientHeight);
+  labels.setSize(el.clientWidth, el.clientHeight);
   camera.aspect = el.clientWidth / Math.max(1, el.clientHeight);
   camera.updateProjectionMatrix();
 }
@@ -208,8 +264,20 @@ function loop(now) {
     state.frame = (state.frame + 1) % state.frames;
     pose(state.frame);
   }
+  render();
+}
+
+function render() {
   controls.update();
   renderer.render(scene, camera);
+  labels.render(scene, camera);
+}
+
+function showFrame(f) {
+  state.playing = false;
+  $("play").textContent = "play";
+  state.frame = f;
+  pose(f);
 }
 
 // ---------------------------------------------------------------- wiring
@@ -221,16 +289,34 @@ $("play").onclick = () => {
   $("play").textContent = state.playing ? "pause" : "play";
 };
 $("timeline").oninput = () => {
-  if (!state.result) return;
-  state.playing = false;
-  $("play").textContent = "play";
-  state.frame = Number($("timeline").value);
-  pose(state.frame);
+  if (state.result) showFrame(Number($("timeline").value));
 };
+for (const id of ["show-robot", "show-keypoints", "show-targets"]) $(id).onchange = applyVisibility;
+// For the headless test and the console: the scene, the robot and a synchronous redraw.
+window.dreamctl = { state, scene, camera, renderer, render, showFrame, applyVisibility };
 window.addEventListener("resize", resize);
 addConstraint();
 resize();
 requestAnimationFrame(loop);
+document.body.dataset.robot = "loading";
+loadRobot()
+  .then((robot) => {
+    state.robot = robot;
+    robot.world.visible = false;
+    scene.add(robot.world);
+    document.body.dataset.robotMeshes = String(robot.meshes.length);
+    document.body.dataset.robot = "loaded";
+    if (state.result) {
+      applyVisibility();
+      pose(state.frame);
+    }
+  })
+  .catch((err) => {
+    document.body.dataset.robot = "error";
+    $("robot-status").textContent = `robot model unavailable (${err.message || err}); showing keypoints only`;
+    $("show-keypoints").checked = true;
+    applyVisibility();
+  });
 loadLists()
   .then(() => {
     document.body.dataset.state = "ready";
