@@ -164,6 +164,7 @@ def test_prompt_in_headless_chromium_renders_a_trajectory(server_url: str, tmp_p
     x0, y0, x1, y1 = robot["bbox"]
     assert robot["covered"] > 2000, robot["covered"]
     assert 0 <= x0 < x1 < cw and 0 <= y0 < y1 < ch and y1 - y0 > 100, robot["bbox"]
+    assert robot["keypointPixels"] > 200, robot["keypointPixels"]  # the overlay toggles on
 
     # Links sit where MuJoCo's FK of the returned trajectory puts them, and move as frames change.
     traj = robot["trajectory"]

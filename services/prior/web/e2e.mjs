@@ -36,16 +36,25 @@ async function ROBOT_CHECKS(links) {
   robot.world.visible = false;
   const without = grab();
   robot.world.visible = true;
-  let covered = 0, x0 = canvas.width, y0 = canvas.height, x1 = -1, y1 = -1;
-  for (let i = 0; i < withRobot.length; i += 4) {
-    const diff = Math.abs(withRobot[i] - without[i]) + Math.abs(withRobot[i + 1] - without[i + 1])
-      + Math.abs(withRobot[i + 2] - without[i + 2]);
-    if (diff > 24) {
-      covered += 1;
-      const x = (i / 4) % canvas.width, y = Math.floor(i / 4 / canvas.width);
-      x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y);
+  const changed = (a, b) => {
+    let n = 0, x0 = canvas.width, y0 = canvas.height, x1 = -1, y1 = -1;
+    for (let i = 0; i < a.length; i += 4) {
+      if (Math.abs(a[i] - b[i]) + Math.abs(a[i + 1] - b[i + 1]) + Math.abs(a[i + 2] - b[i + 2]) > 24) {
+        n += 1;
+        const x = (i / 4) % canvas.width, y = Math.floor(i / 4 / canvas.width);
+        x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y);
+      }
     }
-  }
+    return { n, bbox: [x0, y0, x1, y1] };
+  };
+  const meshes = changed(withRobot, without);
+  // The keypoint overlay, drawn alone (robot hidden), against nothing drawn.
+  show("show-robot", false);
+  show("show-keypoints", true);
+  d.applyVisibility();
+  const keypoints = changed(grab(), without).n;
+  show("show-robot", true);
+  show("show-keypoints", false);
   show("show-targets", true);
   d.applyVisibility();
   const last = d.state.frames - 1;
@@ -64,8 +73,9 @@ async function ROBOT_CHECKS(links) {
     meshesWithVertices: robot.meshes.filter((m) => m.geometry.attributes.position.count > 0).length,
     visible: robot.world.visible,
     canvas: [canvas.width, canvas.height],
-    covered,
-    bbox: [x0, y0, x1, y1],
+    covered: meshes.n,
+    bbox: meshes.bbox,
+    keypointPixels: keypoints,
     frames: { 0: first, [last]: end },
     playA,
     playB,

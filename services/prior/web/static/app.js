@@ -119,9 +119,6 @@ function showResult(data, constraints) {
     list.append(li);
   };
   item(`constraint error ${(s.constraint_error_m * 100).toFixed(1)} cm (decoded keypoints)`);
-  if (s.robot_constraint_error_m != null) {
-    item(`constraint error ${(s.robot_constraint_error_m * 100).toFixed(1)} cm (robot, after F_post)`);
-  }
   if (s.f_post_error_m != null) item(`F_post tracking error ${(s.f_post_error_m * 100).toFixed(1)} cm`);
   for (const f of s.filters) item(`${f.name}: ${f.reason}`, f.passed);
   item(`sampled in ${data.timings.total_s.toFixed(2)} s (${data.timings.batch_samples} samples in the pass)`);
@@ -177,12 +174,16 @@ const bones = new THREE.LineSegments(boneGeom, new THREE.LineBasicMaterial({ col
 scene.add(bones);
 let targets = [];
 
-// The robot-measured error of constraint i, m, when the response carries one (the G1's own
-// keypoint after F_post); otherwise the decoded keypoints' error, labelled so.
+// Field of a response's constraint_errors[i] holding the robot-measured error (the G1's own
+// keypoint after F_post), m; absent from older servers.
+const ROBOT_ERROR_FIELD = "robot_mean_m";
+
+// The robot-measured error of constraint i when the response carries one, otherwise the decoded
+// keypoints' error, labelled so.
 function constraintError(sample, i) {
   const e = (sample.constraint_errors || []).find((c) => c.index === i);
   if (!e) return null;
-  if (e.robot_mean_m != null) return { m: e.robot_mean_m, source: "robot" };
+  if (e[ROBOT_ERROR_FIELD] != null) return { m: e[ROBOT_ERROR_FIELD], source: "robot" };
   return { m: e.mean_m, source: "decoded" };
 }
 
