@@ -148,8 +148,10 @@ def test_prompt_in_headless_chromium_renders_a_trajectory(server_url: str, tmp_p
     assert (w, h) == (1280, 800) and colours > 20  # a drawn page, not a blank one
 
     # The target's label carries the robot-measured error when the server sent one, else the decoded.
-    (err,) = result["constraintErrors"]
-    source = "robot" if err.get("robot_mean_m") is not None else "decoded"
+    # (A server measuring on the robot also sends decoded_constraint_error_m; an older one does not.)
+    (err,) = result["sample"]["constraint_errors"]
+    measured = "decoded_constraint_error_m" in result["sample"] and err["mean_m"] is not None
+    source = "robot" if measured else "decoded"
     assert len(result["labels"]) == 1 and result["labels"][0].startswith("right_wrist "), result["labels"]
     assert result["labels"][0].endswith(f" cm ({source})"), result["labels"]
 

@@ -119,7 +119,7 @@ try {
     download: !document.getElementById("download").disabled,
     robotState: document.body.dataset.robot,
     labels: [...document.querySelectorAll(".target-label")].map((e) => e.textContent),
-    constraintErrors: window.dreamctl.state.result.sample.constraint_errors,
+    sample: (({ trajectory, keypoints, features, ...rest }) => rest)(window.dreamctl.state.result.sample),
   }));
   out.robot = robot;
   out.logs = logs;

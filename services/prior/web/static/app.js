@@ -118,7 +118,13 @@ function showResult(data, constraints) {
     if (ok !== undefined) li.className = ok ? "pass" : "fail";
     list.append(li);
   };
-  item(`constraint error ${(s.constraint_error_m * 100).toFixed(1)} cm (decoded keypoints)`);
+  const cm = (m) => `${(m * 100).toFixed(1)} cm`;
+  if (robotMeasured(s)) {
+    if (s.constraint_error_m != null) item(`constraint error ${cm(s.constraint_error_m)} (robot, after F_post)`);
+    item(`constraint error ${cm(s.decoded_constraint_error_m)} (decoded keypoints)`);
+  } else {
+    item(`constraint error ${cm(s.constraint_error_m)} (decoded keypoints)`);
+  }
   if (s.f_post_error_m != null) item(`F_post tracking error ${(s.f_post_error_m * 100).toFixed(1)} cm`);
   for (const f of s.filters) item(`${f.name}: ${f.reason}`, f.passed);
   item(`sampled in ${data.timings.total_s.toFixed(2)} s (${data.timings.batch_samples} samples in the pass)`);
@@ -174,17 +180,19 @@ const bones = new THREE.LineSegments(boneGeom, new THREE.LineBasicMaterial({ col
 scene.add(bones);
 let targets = [];
 
-// Field of a response's constraint_errors[i] holding the robot-measured error (the G1's own
-// keypoint after F_post), m; absent from older servers.
-const ROBOT_ERROR_FIELD = "robot_mean_m";
+// A server that measures constraint errors on the robot (FK of the F_post trajectory) sends them as
+// constraint_error_m / constraint_errors[i].mean_m (null without a trajectory) and the decoded
+// keypoints' as decoded_constraint_error_m / decoded_mean_m; an older one sends only the decoded
+// errors, as constraint_error_m / mean_m.
+const robotMeasured = (sample) => "decoded_constraint_error_m" in sample;
 
-// The robot-measured error of constraint i when the response carries one, otherwise the decoded
-// keypoints' error, labelled so.
+// Constraint i's robot-measured error when the response carries one, else its decoded error.
 function constraintError(sample, i) {
   const e = (sample.constraint_errors || []).find((c) => c.index === i);
   if (!e) return null;
-  if (e[ROBOT_ERROR_FIELD] != null) return { m: e[ROBOT_ERROR_FIELD], source: "robot" };
-  return { m: e.mean_m, source: "decoded" };
+  if (!robotMeasured(sample)) return { m: e.mean_m, source: "decoded" };
+  if (e.mean_m != null) return { m: e.mean_m, source: "robot" };
+  return { m: e.decoded_mean_m, source: "decoded" };
 }
 
 function targetLabel(c, err) {
