@@ -15,8 +15,17 @@ Its JSON answer is :class:`SampleResponse`. With ``Accept: application/x-npz`` t
 ``.npz`` (:data:`SAMPLES_NPZ_SCHEMA`) holding, for S samples of T frames: ``root_pos`` (S, T, 3),
 ``root_quat`` (S, T, 4), ``joint_pos`` (S, T, 29), ``hand_state`` (S, T, 2) when trajectories were
 asked for; ``keypoints`` (S, T, 22, 3) and ``features`` (S, T, 263) when asked for;
-``constraint_error_m`` (S,); ``joint_names`` (29,), ``fps`` (), ``schema`` () and ``summary`` ()
+``constraint_error_m`` (S,) — measured on the robot trajectory, NaN where no trajectory was made —
+and ``decoded_constraint_error_m`` (S,) — on the decoded keypoints; ``kept`` (S,) (1 kept, 0
+rejected, -1 no filters ran); ``joint_names`` (29,), ``fps`` (), ``schema`` () and ``summary`` ()
 — the JSON :class:`SampleResponse` without its arrays.
+
+A free request is judged by :data:`DEFAULT_SAMPLE_FILTERS` (physical plausibility) unless it sets
+``default_filters`` to false (e.g. for a jump, whose feet leave the floor) or names the filter
+itself with its own parameters. With ``max_draws`` above ``num_samples`` rejected samples are
+replaced by new draws (seeds (seed, j) for j = num_samples, num_samples + 1, …) until
+``num_samples`` are kept or ``max_draws`` samples were drawn; ``samples`` lists every draw, kept or
+not, and ``num_accepted`` / ``num_rejected`` count them.
 
 ``POST /v1/batches`` (:class:`CreateBatchRequest`) starts a reference batch on the
 ``prior-batch`` stream; ``GET /v1/batches/{id}`` is :class:`BatchStatus`; ``GET
@@ -40,7 +49,7 @@ from datetime import datetime
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from protos.embodiment import FEATURE_KEYPOINT_NAMES, JOINT_NAMES
 from protos.errors import InvalidInput
@@ -51,7 +60,9 @@ from protos.trajectory import RobotTrajectory
 
 __all__ = [
     "BATCH_MANIFEST_SCHEMA",
+    "DEFAULT_SAMPLE_FILTERS",
     "MAX_CONSTRAINTS",
+    "MAX_DRAWS_PER_REQUEST",
     "MAX_LENGTH_S",
     "MAX_LOSS_POINTS",
     "MAX_SAMPLES_PER_REQUEST",
@@ -100,6 +111,11 @@ MAX_SAMPLES_PER_REQUEST = 16
 """Most samples one synchronous request may ask for (bigger jobs are batches); servers may set less."""
 MAX_CONSTRAINTS = 64
 """Most constraint entries per request."""
+MAX_DRAWS_PER_REQUEST = 64
+"""Most samples one synchronous request may draw when it replaces rejected ones (``max_draws``)."""
+DEFAULT_SAMPLE_FILTERS: tuple[str, ...] = ("grounded", "joint_limits")
+"""Filters every free sampling request runs unless ``default_filters`` is false: the robot stands
+on the floor and stays inside its joint limits (issue 15; ``services.prior.filters``)."""
 MAX_LOSS_POINTS = 200
 """Most ``[step, loss]`` points in a training status (the curve is subsampled to fit a report plot)."""
 
@@ -191,10 +207,20 @@ class SampleRequest(BaseModel):
     model: str | None = Field(default=None, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
     """Registered model id (``GET /v1/models``); the server's default when omitted."""
     filters: list[FilterSpec] = Field(default_factory=list, max_length=16)
-    """Filters to judge each trajectory by (those that need no task instance: ``root_height``,
-    ``foot_slip``, ``foot_stability``, ``root_yaw``, ``joint_limits``, ``joint_velocity``)."""
+    """Filters to judge each trajectory by (those that need no task instance: ``grounded``,
+    ``root_height``, ``foot_slip``, ``foot_stability``, ``root_yaw``, ``joint_limits``,
+    ``joint_velocity``), besides the default ones."""
+    default_filters: bool = True
+    """Also run :data:`DEFAULT_SAMPLE_FILTERS` (those not named in ``filters``). Set false for
+    motions that leave the floor on purpose (a jump); a filter named in ``filters`` takes its
+    parameters from there (e.g. ``{"name": "grounded", "params": {"min_share": 0.5}}``)."""
+    max_draws: int | None = Field(default=None, ge=1, le=MAX_DRAWS_PER_REQUEST)
+    """Most samples to draw so that ``num_samples`` pass the filters (rejected ones are replaced
+    by new draws); None: ``num_samples`` (no replacement, the answer says how many were rejected).
+    Must be at least ``num_samples``."""
     return_: list[ReturnField] = Field(default=["trajectory", "keypoints"], alias="return", max_length=3)
-    """What to send back per sample; without ``trajectory`` F_post is skipped (and so are filters)."""
+    """What to send back per sample. F_post runs when ``trajectory`` is asked for or any filter
+    (default ones included) is to run; with neither, the robot constraint error is None."""
 
     @field_validator("text")
     @classmethod
@@ -203,10 +229,23 @@ class SampleRequest(BaseModel):
             raise ValueError("must not be blank")
         return v
 
+    @field_validator("max_draws")
+    @classmethod
+    def _draws(cls, v: int | None, info: ValidationInfo) -> int | None:
+        n = info.data.get("num_samples")
+        if v is not None and n is not None and v < n:
+            raise ValueError(f"must be at least num_samples ({n}), got {v}")
+        return v
+
     @property
     def num_frames(self) -> int:
         """Clip length in frames."""
         return num_frames_of(self.length_s)
+
+    @property
+    def draw_budget(self) -> int:
+        """Most samples to draw (``max_draws``, or ``num_samples``)."""
+        return self.max_draws or self.num_samples
 
 
 class TrajectoryArrays(BaseModel):
@@ -235,10 +274,18 @@ class ConstraintError(BaseModel):
     """Index into the request's ``constraints``."""
     keypoint: str
     """Constrained keypoint."""
-    mean_m: float
-    """Mean distance over its frames, m (decoded keypoints of the generated features)."""
-    max_m: float
-    """Largest distance, m."""
+    frame: str
+    """The G1 frame measured for it (``protos.embodiment.FEATURE_KEYPOINTS``, e.g.
+    ``right_wrist_yaw_link``)."""
+    mean_m: float | None
+    """Mean distance over its frames, m, on the robot trajectory (forward kinematics of
+    ``root_pos``, ``root_quat``, ``joint_pos``); None when no trajectory was made."""
+    max_m: float | None
+    """Largest such distance, m."""
+    decoded_mean_m: float
+    """Mean distance of the decoded keypoint of the generated features (before F_post), m."""
+    decoded_max_m: float
+    """Largest such distance, m."""
 
 
 class FilterResult(BaseModel):
@@ -256,16 +303,23 @@ class SampleResult(BaseModel):
 
     index: int
     """Row in the request, 0..num_samples-1."""
-    constraint_error_m: float
-    """Mean L2 over every constrained entry, m (OmniControl's Avg. err), 0 when unconstrained."""
+    constraint_error_m: float | None
+    """Mean L2 over every constrained entry, m (OmniControl's Avg. err), measured on the robot
+    trajectory (forward kinematics); 0 when unconstrained, None when no trajectory was made."""
+    decoded_constraint_error_m: float
+    """The same on the decoded keypoints of the generated features (before F_post): what the
+    diffusion guidance reached, not what the robot does."""
     constraint_errors: list[ConstraintError]
-    """Per constraint."""
+    """Per constraint (robot and decoded)."""
     f_post_error_m: float | None = None
-    """Mean distance between the G1's keypoints after F_post and the decoded ones, m."""
+    """Mean distance between the G1's keypoints after F_post and the decoded ones, m (F_post also
+    moves the clip onto the floor and onto the constraints, so this is not a tracking failure)."""
     filters: list[FilterResult] = Field(default_factory=list)
-    """Verdicts of the requested filters on the F_post trajectory."""
+    """Verdicts of the filters (requested and default) on the F_post trajectory."""
     kept: bool | None = None
     """Whether every filter passed (None: no filters ran)."""
+    rejected_by: list[str] = Field(default_factory=list)
+    """Reasons of the filters that failed (``"<name>: <reason>"``), empty when kept."""
     trajectory: TrajectoryArrays | None = None
     """The executable G1 motion, when asked for."""
     keypoints: list[list[list[float]]] | None = None
@@ -304,6 +358,13 @@ class SampleResponse(BaseModel):
     num_frames: int
     fps: float
     samples: list[SampleResult]
+    """Every drawn sample, kept or rejected (``kept``), in draw order."""
+    num_accepted: int
+    """Samples that passed every filter (all of them when no filters ran), at most ``num_samples``."""
+    num_rejected: int
+    """Samples a filter rejected."""
+    filters: list[str] = Field(default_factory=list)
+    """Names of the filters that judged every sample (requested and default)."""
     timings: SampleTimings
 
 

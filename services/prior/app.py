@@ -57,6 +57,8 @@ from services.prior.serving import (
     Prepared,
     answer,
     answer_npz,
+    merge_outcomes,
+    next_round,
     prepare,
     run_batch,
     trajectory_arrays,
@@ -152,17 +154,26 @@ def get_task_info(name: str) -> TaskInfo:
 async def create_samples(
     body: SampleRequest, request: Request, registry: RegistryDep, batcher: BatcherDep, settings: SettingsDep
 ) -> Response:
-    """Sample synchronously (batched with concurrent requests of the same model, preset and length)."""
+    """Sample synchronously (batched with concurrent requests of the same model, preset and length).
+
+    Rejected samples are replaced by new draws up to ``max_draws`` (``serving.next_round``).
+    """
     model = registry.get(body.model, "body.model")
     prepared = prepare(body, model.id, settings.max_samples_per_request)
-    try:
-        outcome = await batcher.submit(prepared)
-    except QueueFull:
-        raise HTTPException(
-            429,
-            {"message": f"{batcher.depth} requests are waiting; retry later", "code": "too_many_requests"},
-            headers={"Retry-After": str(settings.retry_after_s)},
-        ) from None
+    rounds: list[BatchOutcome] = []
+    while (part := next_round(prepared, rounds)) is not None:  # rejected draws are replaced
+        try:
+            rounds.append(await batcher.submit(part))
+        except QueueFull:
+            raise HTTPException(
+                429,
+                {
+                    "message": f"{batcher.depth} requests are waiting; retry later",
+                    "code": "too_many_requests",
+                },
+                headers={"Retry-After": str(settings.retry_after_s)},
+            ) from None
+    outcome = merge_outcomes(rounds)
     response = await run_in_threadpool(answer, prepared, outcome)
     _observe(request.app, prepared, response)
     if _wants_npz(request):

@@ -5,7 +5,12 @@ with a slow sway), half put the right wrist at one keyframe (frame 100, in front
 each with fixed seeds. Reported per preset: seconds per sample (wall clock, both presets in the
 same process on the same machine, taking turns batch by batch), Control L2 (mean distance on
 constrained entries, m, also per prompt) and the foot-skating ratio of the decoded feet.
-The last line printed is one JSON object (issue 4).
+Control L2 is measured twice: ``robot_control_l2_m`` on the robot trajectory that F_post makes of
+each sample (with the prompt's constraints, ``postprocess.features_to_trajectories``; MuJoCo
+forward kinematics of ``root_pos``, ``root_quat``, ``joint_pos``) — what a user of the robot
+motion gets — and ``control_l2_m`` on the decoded keypoints (what the guidance reached; issue 15:
+the two differ). F_post's time is reported apart (``f_post_s_per_sample``), not in
+``s_per_sample``. The last line printed is one JSON object (issue 4).
 """
 
 from __future__ import annotations
@@ -22,8 +27,10 @@ from protos.metrics import foot_skating_ratio
 from protos.motion import FEATURE_FPS
 from services.prior.guidance import PRESETS, Constraint, GuidancePreset, dense_hints
 from services.prior.pipeline import PriorPipeline, load_pipeline
+from services.prior.postprocess import features_to_trajectories
+from services.prior.tasks.geometry import frame_poses_np
 
-__all__ = ["bench_prior", "run_presets"]
+__all__ = ["bench_prior", "robot_control_error", "run_presets"]
 
 _FOOT = (emb.FEATURE_KEYPOINT_NAMES.index("left_foot"), emb.FEATURE_KEYPOINT_NAMES.index("right_foot"))
 _SOLE_BELOW_FOOT_M = -emb.FOOT_SOLE_POINTS["heel"][2]
@@ -68,13 +75,50 @@ def _batches(num_samples: int, num_frames: int, batch: int) -> list[_Batch]:
     return out
 
 
-def _measure(wall: float, num_samples: int, errs: list[np.ndarray], kps: list[np.ndarray]) -> dict:
-    e = np.concatenate(errs)
-    by_prompt = {name: float(e[j :: len(_PROMPT_NAMES)].mean()) for j, name in enumerate(_PROMPT_NAMES)}
+_FRAMES = tuple(f for _, f in emb.FEATURE_KEYPOINTS)
+
+
+def robot_control_error(
+    features: np.ndarray, keypoints: np.ndarray, texts: list[str], hint: np.ndarray, mask: np.ndarray
+) -> np.ndarray:
+    """F_post with the constraints, then the mean distance on constrained entries by MuJoCo FK, (B,) m.
+
+    Args:
+        features: (B, N, 263) raw features.
+        keypoints: (B, N, 22, 3) decoded keypoints.
+        texts: (B,) prompts.
+        hint: (B, N, 22, 3) targets, start frame.
+        mask: (B, N, 22) bool.
+    """
+    trajs, _ = features_to_trajectories(features, keypoints, texts, hint=hint, hint_mask=mask)
+    out = np.zeros(len(trajs))
+    for b, t in enumerate(trajs):
+        pos, _ = frame_poses_np(_FRAMES, t.root_pos, t.root_quat, t.joint_pos)
+        d = np.linalg.norm(pos - hint[b], axis=-1)[mask[b]]
+        out[b] = float(d.mean()) if d.size else 0.0
+    return out
+
+
+def _by_prompt(e: np.ndarray) -> dict[str, float]:
+    return {name: float(e[j :: len(_PROMPT_NAMES)].mean()) for j, name in enumerate(_PROMPT_NAMES)}
+
+
+def _measure(
+    wall: float,
+    post: float,
+    num_samples: int,
+    errs: list[np.ndarray],
+    robot: list[np.ndarray],
+    kps: list[np.ndarray],
+) -> dict:
+    e, r = np.concatenate(errs), np.concatenate(robot)
     return {
         "s_per_sample": wall / num_samples,
+        "f_post_s_per_sample": post / num_samples,
+        "robot_control_l2_m": float(r.mean()),
+        "robot_control_l2_by_prompt_m": _by_prompt(r),
         "control_l2_m": float(e.mean()),
-        "control_l2_by_prompt_m": by_prompt,
+        "control_l2_by_prompt_m": _by_prompt(e),
         "skate_ratio": _skating(np.concatenate(kps)),
     }
 
@@ -93,7 +137,9 @@ def run_presets(
     machine's load during the run affects them alike.
     """
     wall = dict.fromkeys(presets, 0.0)
+    post = dict.fromkeys(presets, 0.0)
     errs: dict[str, list[np.ndarray]] = {n: [] for n in presets}
+    robot: dict[str, list[np.ndarray]] = {n: [] for n in presets}
     kps: dict[str, list[np.ndarray]] = {n: [] for n in presets}
     for k, (texts, hint, mask) in enumerate(_batches(num_samples, num_frames, batch)):
         for name, preset in presets.items():
@@ -103,7 +149,14 @@ def run_presets(
             wall[name] += time.perf_counter() - t0
             errs[name].append(out.control_error_m.numpy())
             kps[name].append(out.keypoints.numpy())
-    return {n: _measure(wall[n], num_samples, errs[n], kps[n]) for n in presets}
+            t0 = time.perf_counter()
+            robot[name].append(
+                robot_control_error(
+                    out.features.numpy(), out.keypoints.numpy(), texts, hint.numpy(), mask.numpy()
+                )
+            )
+            post[name] += time.perf_counter() - t0
+    return {n: _measure(wall[n], post[n], num_samples, errs[n], robot[n], kps[n]) for n in presets}
 
 
 def bench_prior(
@@ -129,6 +182,8 @@ def bench_prior(
         "omnicontrol_s_per_sample": results["omnicontrol"]["s_per_sample"],
         "fast_s_per_sample": results["fast"]["s_per_sample"],
         "speedup": results["omnicontrol"]["s_per_sample"] / max(results["fast"]["s_per_sample"], 1e-12),
+        "omnicontrol_robot_control_l2_m": results["omnicontrol"]["robot_control_l2_m"],
+        "fast_robot_control_l2_m": results["fast"]["robot_control_l2_m"],
         "omnicontrol_control_l2_m": results["omnicontrol"]["control_l2_m"],
         "fast_control_l2_m": results["fast"]["control_l2_m"],
         "l2_ratio": results["fast"]["control_l2_m"] / max(results["omnicontrol"]["control_l2_m"], 1e-12),

@@ -6,8 +6,12 @@ constraint (right wrist at one keyframe, a different target per client), one aft
 asking for ``.npz`` answers. Offline arm: after the server has stopped, the same rows (same texts,
 constraints and per-row seeds) drawn in this process in one ``PriorPipeline.sample`` call. Both
 arms are warmed up first (model load, first pass). Reported: request latency p50/p99 (client
-side), samples/s of each arm and their ratio; the last line printed is one JSON object with keys
-``p50_ms``, ``p99_ms``, ``served_samples_per_s``, ``offline_samples_per_s``, ``ratio``.
+side), samples/s of each arm and their ratio, and the served answers' Control L2 — on the robot
+trajectory (forward kinematics, with ``--trajectories``) and on the decoded keypoints; the last line
+printed is one JSON object with keys ``p50_ms``, ``p99_ms``, ``served_samples_per_s``,
+``offline_samples_per_s``, ``ratio``, ``robot_control_l2_m`` (None without trajectories) and
+``decoded_control_l2_m``. Without ``--trajectories`` the requests opt out of the default filters
+(which would run F_post), so both arms measure the sampler alone.
 """
 
 from __future__ import annotations
@@ -59,6 +63,7 @@ def request_body(cfg: BenchConfig, client: int, k: int) -> dict[str, Any]:
         "seed": client * 10_000 + k,
         "guidance": cfg.guidance,
         "return": ["trajectory", "keypoints"] if cfg.trajectories else ["keypoints"],
+        "default_filters": cfg.trajectories,
     }
 
 
@@ -78,7 +83,9 @@ def _start_server(cfg: BenchConfig, port: int, log: Path) -> subprocess.Popen[by
         return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
 
 
-async def _served(cfg: BenchConfig, base: str) -> tuple[list[float], float]:
+async def _served(cfg: BenchConfig, base: str) -> tuple[list[float], float, dict[str, list[float]]]:
+    import io
+
     import httpx
 
     timeout = httpx.Timeout(600.0)
@@ -86,6 +93,7 @@ async def _served(cfg: BenchConfig, base: str) -> tuple[list[float], float]:
         warm = await http.post("/v1/samples", json=request_body(cfg, 0, -1) | {"seed": 1})
         warm.raise_for_status()
         latencies: list[float] = []
+        errors: dict[str, list[float]] = {"robot": [], "decoded": []}
 
         async def client(c: int) -> None:
             for k in range(cfg.requests):
@@ -95,10 +103,13 @@ async def _served(cfg: BenchConfig, base: str) -> tuple[list[float], float]:
                 )
                 r.raise_for_status()
                 latencies.append(time.perf_counter() - t0)
+                with np.load(io.BytesIO(r.content)) as z:
+                    errors["robot"].extend(z["constraint_error_m"].tolist())
+                    errors["decoded"].extend(z["decoded_constraint_error_m"].tolist())
 
         t0 = time.perf_counter()
         await asyncio.gather(*(client(c) for c in range(cfg.clients)))
-        return latencies, time.perf_counter() - t0
+        return latencies, time.perf_counter() - t0, errors
 
 
 def _wait_ready(base: str, proc: subprocess.Popen[bytes], log: Path, timeout_s: float = 300.0) -> None:
@@ -143,16 +154,23 @@ def _offline(cfg: BenchConfig, checkpoint: Path) -> float:
     ]
     n, preset = preps[0].request.num_frames, PRESETS[cfg.guidance]
     warm = pipe.sample(texts[: cfg.samples], n, preset, hint[: cfg.samples], mask[: cfg.samples])
+    h, m = hint.numpy(), mask.numpy()
     if cfg.trajectories:
-        features_to_trajectories(warm.features.numpy(), warm.keypoints.numpy(), texts[: cfg.samples])
+        features_to_trajectories(
+            warm.features.numpy(),
+            warm.keypoints.numpy(),
+            texts[: cfg.samples],
+            hint=h[: cfg.samples],
+            hint_mask=m[: cfg.samples],
+        )
     t0 = time.perf_counter()
     out = pipe.sample(texts, n, preset, hint, mask, gens)
     if cfg.trajectories:
-        features_to_trajectories(out.features.numpy(), out.keypoints.numpy(), texts)
+        features_to_trajectories(out.features.numpy(), out.keypoints.numpy(), texts, hint=h, hint_mask=m)
     return time.perf_counter() - t0
 
 
-def bench_prior_server(cfg: BenchConfig) -> dict[str, float]:
+def bench_prior_server(cfg: BenchConfig) -> dict[str, float | None]:
     """Run both arms; print one JSON line per arm, then the summary line; returns the summary."""
     from services.common.artifacts import ArtifactStore
     from services.common.settings import load_settings
@@ -168,14 +186,18 @@ def bench_prior_server(cfg: BenchConfig) -> dict[str, float]:
     proc = _start_server(BenchConfig(**{**asdict(cfg), "checkpoint": str(checkpoint)}), port, log)
     try:
         _wait_ready(base, proc, log)
-        latencies, served_s = asyncio.run(_served(cfg, base))
+        latencies, served_s, errors = asyncio.run(_served(cfg, base))
     finally:
         proc.terminate()
         proc.wait(timeout=30)
     total = cfg.clients * cfg.requests * cfg.samples
     lat = np.array(latencies) * 1000
+    robot = float(np.mean(errors["robot"])) if cfg.trajectories else None
+    decoded = float(np.mean(errors["decoded"]))
     served = {
         "arm": "served",
+        "robot_control_l2_m": robot,
+        "decoded_control_l2_m": decoded,
         "clients": cfg.clients,
         "requests": cfg.clients * cfg.requests,
         "samples": total,
@@ -199,6 +221,8 @@ def bench_prior_server(cfg: BenchConfig) -> dict[str, float]:
         "served_samples_per_s": served_rate,
         "offline_samples_per_s": total / offline_s,
         "ratio": served_rate / (total / offline_s),
+        "robot_control_l2_m": robot,
+        "decoded_control_l2_m": decoded,
     }
     print(json.dumps(summary), flush=True)
     return summary

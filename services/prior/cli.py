@@ -69,7 +69,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="start-frame target of a keypoint at 20 fps frame(s) (repeatable)",
     )
     s.add_argument("--length-s", type=float, default=10.0, help="clip length, s (≤ 10)")
-    s.add_argument("--num-samples", type=int, default=4)
+    s.add_argument("--num-samples", type=int, default=4, help="samples wanted (≤ 16)")
+    s.add_argument(
+        "--max-draws", type=int, help="draw up to this many so that --num-samples pass the filters"
+    )
+    s.add_argument(
+        "--filter", action="append", default=[], metavar="NAME", help="extra filter by name (repeatable)"
+    )
+    s.add_argument(
+        "--no-default-filters",
+        action="store_true",
+        help="skip the default grounded and joint_limits filters (e.g. for a jump)",
+    )
     s.add_argument("--preset", default="fast", help="guidance preset: fast (default) or omnicontrol")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", type=Path, required=True, help="directory for sample_XX.npz + samples.json")
@@ -351,53 +362,93 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _sample(args: argparse.Namespace) -> int:
-    import numpy as np
-    import torch
+def _sample_request(args: argparse.Namespace) -> object:
+    """``prior sample``'s arguments as a ``protos.api_prior.SampleRequest`` (the HTTP API's body)."""
+    from pydantic import ValidationError
 
-    from protos.motion import FEATURE_FPS, MAX_FRAMES
-    from services.prior.guidance import PRESETS, Constraint, dense_hints
-    from services.prior.pipeline import load_pipeline
-    from services.prior.postprocess import features_to_trajectories
+    from protos.api_prior import MAX_LENGTH_S, MAX_SAMPLES_PER_REQUEST, ConstraintSpec, SampleRequest
+    from protos.tasks import FilterSpec
+    from services.prior.guidance import PRESETS
 
     if args.preset not in PRESETS:
         raise InvalidInput("--preset", f"unknown preset {args.preset!r}; choose from {sorted(PRESETS)}")
-    if not 0 < args.length_s <= MAX_FRAMES / FEATURE_FPS:
+    if not 0 < args.length_s <= MAX_LENGTH_S:
+        raise InvalidInput("--length-s", f"must be in (0, {MAX_LENGTH_S:g}] s, got {args.length_s}")
+    if not 1 <= args.num_samples <= MAX_SAMPLES_PER_REQUEST:
         raise InvalidInput(
-            "--length-s", f"must be in (0, {MAX_FRAMES / FEATURE_FPS:g}] s, got {args.length_s}"
+            "--num-samples", f"must be in [1, {MAX_SAMPLES_PER_REQUEST}], got {args.num_samples}"
         )
-    if not 1 <= args.num_samples <= 64:
-        raise InvalidInput("--num-samples", f"must be in [1, 64], got {args.num_samples}")
+    if args.max_draws is not None and args.max_draws < args.num_samples:
+        raise InvalidInput("--max-draws", f"must be at least --num-samples ({args.num_samples})")
     if not args.text.strip():
         raise InvalidInput("--text", "must not be empty")
-    n = max(2, round(args.length_s * FEATURE_FPS))
-    cons = [
-        Constraint(kp, frames, (xyz,))
-        for kp, frames, xyz in (parse_constraint(c, i) for i, c in enumerate(args.constraint))
-    ]
-    hint, mask = dense_hints(cons, n)
-    B = args.num_samples
+    cons = [parse_constraint(c, i) for i, c in enumerate(args.constraint)]
+    try:
+        specs = [ConstraintSpec(keypoint=kp, frames=list(fr), xyz=xyz) for kp, fr, xyz in cons]
+    except ValidationError as exc:
+        raise InvalidInput("--constraint", exc.errors()[0]["msg"]) from None
+    try:
+        return SampleRequest(
+            text=args.text,
+            length_s=args.length_s,
+            constraints=specs,
+            num_samples=args.num_samples,
+            seed=args.seed,
+            guidance=args.preset,
+            filters=[FilterSpec(name=n) for n in args.filter],
+            default_filters=not args.no_default_filters,
+            max_draws=args.max_draws,
+        )
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise InvalidInput(".".join(str(x) for x in err["loc"]) or "arguments", err["msg"]) from None
+
+
+def _sample(args: argparse.Namespace) -> int:
+    """Sample through the server's own path, without HTTP.
+
+    ``serving``: F_post with the constraints, robot errors, filters, replacement of rejected draws.
+    """
+    import numpy as np
+
+    from services.prior.pipeline import load_pipeline
+    from services.prior.serving import answer, merge_outcomes, next_round, prepare, run_batch
+
+    req = _sample_request(args)
+    if args.seed < 0:
+        raise InvalidInput("--seed", f"must be >= 0, got {args.seed}")
+    try:
+        prepared = prepare(req, args.checkpoint.name, req.num_samples)  # type: ignore[attr-defined]
+    except InvalidInput as exc:
+        flag = {"body.filters": "--filter", "body.constraints": "--constraint"}
+        raise InvalidInput(
+            next((v for k, v in flag.items() if exc.field.startswith(k)), exc.field), exc.reason
+        ) from None
     pipe = load_pipeline(args.checkpoint)
-    out = pipe.sample(
-        [args.text] * B,
-        n,
-        PRESETS[args.preset],
-        hint[None].repeat(B, 1, 1, 1),
-        mask[None].repeat(B, 1, 1),
-        torch.Generator().manual_seed(args.seed),
-    )
-    feats, kps = out.features.numpy(), out.keypoints.numpy()
-    trajs, post_err = features_to_trajectories(feats, kps, [args.text] * B)
+    rounds = []
+    while (part := next_round(prepared, rounds)) is not None:
+        rounds.extend(run_batch(pipe, [part]))
+    outcome = merge_outcomes(rounds)
+    response = answer(prepared, outcome)
     args.out.mkdir(parents=True, exist_ok=True)
     summary = []
-    for i, traj in enumerate(trajs):
+    assert outcome.trajectories is not None  # prior sample always asks for trajectories
+    for i, (traj, res) in enumerate(zip(outcome.trajectories, response.samples, strict=True)):
         path = traj.save(args.out / f"sample_{i:02d}.npz")
-        np.savez(args.out / f"sample_{i:02d}_features.npz", features=feats[i], keypoints=kps[i])
+        np.savez(
+            args.out / f"sample_{i:02d}_features.npz",
+            features=outcome.features[i],
+            keypoints=outcome.keypoints[i],
+        )
         summary.append(
             {
                 "file": path.name,
-                "control_error_m": float(out.control_error_m[i]),
-                "f_post_error_m": float(post_err[i].mean()),
+                "constraint_error_m": res.constraint_error_m,
+                "decoded_constraint_error_m": res.decoded_constraint_error_m,
+                "constraint_errors": [c.model_dump() for c in res.constraint_errors],
+                "f_post_error_m": res.f_post_error_m,
+                "kept": res.kept,
+                "rejected_by": res.rejected_by,
             }
         )
     (args.out / "samples.json").write_text(
@@ -407,13 +458,29 @@ def _sample(args: argparse.Namespace) -> int:
                 "constraints": args.constraint,
                 "preset": args.preset,
                 "seed": args.seed,
-                "timings": out.timings,
+                "filters": response.filters,
+                "num_accepted": response.num_accepted,
+                "num_rejected": response.num_rejected,
+                "timings": response.timings.model_dump(),
                 "samples": summary,
             },
             indent=2,
         )
     )
-    print(json.dumps({"out": str(args.out), "samples": summary}))
+    brief = [
+        {k: s[k] for k in ("file", "constraint_error_m", "decoded_constraint_error_m", "kept", "rejected_by")}
+        for s in summary
+    ]
+    print(
+        json.dumps(
+            {
+                "out": str(args.out),
+                "num_accepted": response.num_accepted,
+                "num_rejected": response.num_rejected,
+                "samples": brief,
+            }
+        )
+    )
     return 0
 
 

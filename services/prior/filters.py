@@ -187,6 +187,18 @@ class OrientationParams(_Params):
         return _known_keypoints(v)
 
 
+class GroundedParams(_Params):
+    """Parameters of ``grounded``."""
+
+    max_height_m: float = Field(default=0.02, gt=0.0)
+    """A frame is grounded when its lowest sole point (heel or toe of either foot,
+    ``embodiment.FOOT_SOLE_POINTS``) is within this distance of the floor, above or below, m (issue
+    15's bar: 2 cm; a real G1 clip's lowest sole sits at ~0 m, its ankle at 0.033-0.037 m)."""
+    min_share: float = Field(default=0.9, ge=0.0, le=1.0)
+    """Smallest share of grounded frames (issue 15: 90 %; walking keeps a foot down throughout,
+    so lower it, or opt out, for jumps and runs)."""
+
+
 class CountParams(_Params):
     """Parameters of ``joint_limits`` and ``joint_velocity``."""
 
@@ -303,6 +315,16 @@ def _wrist_orientation(ctx: FilterContext, p: OrientationParams) -> FilterVerdic
     return _verdict(name, worst, p.max_angle_rad, worst <= p.max_angle_rad, what, "<=")
 
 
+def _grounded(ctx: FilterContext, p: GroundedParams) -> FilterVerdict:
+    lowest = _sole_tracks(ctx)[..., 2].min(axis=1)  # (T,)
+    share = float(np.mean(np.abs(lowest) <= p.max_height_m))
+    what = (
+        f"share of frames with the lowest sole within {p.max_height_m:g} m of the floor "
+        f"(median lowest sole {float(np.median(lowest)):.3f} m)"
+    )
+    return _verdict("grounded", share, p.min_share, share >= p.min_share, what, ">=")
+
+
 def _joint_limits(ctx: FilterContext, p: CountParams) -> FilterVerdict:
     g = emb.g1()
     n = joint_limit_violations(ctx.trajectory.joint_pos, g.pos_lower, g.pos_upper)
@@ -340,6 +362,7 @@ FILTERS: dict[str, FilterDef] = {
     ),
     "root_height": FilterDef(RootHeightParams, _root_height, "lowest pelvis height"),
     "foot_slip": FilterDef(FootSlipParams, _foot_slip, "foot-skating ratio"),
+    "grounded": FilterDef(GroundedParams, _grounded, "share of frames with a sole on the floor"),
     "foot_stability": FilterDef(FootStabilityParams, _foot_stability, "foot drift from frame 0"),
     "root_yaw": FilterDef(RootYawParams, _root_yaw, "largest |root yaw|"),
     "wrist_orientation": FilterDef(OrientationParams, _wrist_orientation, "angle to the grasp orientation"),

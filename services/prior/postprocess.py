@@ -2,8 +2,24 @@
 
 The decoded 22 keypoints are tracked by the shared optimiser (``services.common.kinematics.solver``
 — the same one retargeting uses) with the 22 feature keypoint frames as targets, scale fixed at 1,
-foot contacts taken from the features' contact dims, the waist locked (27-DoF) by default. Output:
-a RobotTrajectory at 20 fps in the clip's start frame.
+the waist locked (27-DoF) by default. Output: a RobotTrajectory at 20 fps in the clip's start frame.
+
+Two things make the output honour what was asked rather than what was decoded (issue 15):
+
+* **Constraints on the robot.** The request's constraints (``hint``/``hint_mask``: keypoint, frame,
+  start-frame xyz) replace the decoded targets of their entries and weigh
+  ``PostConfig.constraint_weight`` times a decoded keypoint, so the robot's own FK is pulled onto
+  them; every other entry keeps tracking the decoded keypoints (the prior's motion).
+* **Feet from the predicted contacts.** The four contact dims of the features say which foot is
+  grounded on which frame. Before the solve the decoded keypoints are shifted vertically
+  (:func:`ground_keypoints`) so that a grounded foot's ankle sits at its flat-sole height and no
+  foot goes below it — a clip the model generated hovering comes down to the floor; the solver then
+  holds grounded soles on the floor (``contact_height``), still (``foot_slip``) and never below it
+  (``floor``). A clip with no predicted contact at all is lowered until its lowest foot touches the
+  floor once (a jump stays a jump, but nothing hovers for the whole clip).
+
+Shapes are fixed per (batch, bucket), and per-frame keypoint weights are always (B, L, 22), so the
+solver compiles once per bucket whatever the constraints.
 """
 
 from __future__ import annotations
@@ -21,10 +37,14 @@ from protos.trajectory import RobotTrajectory
 from services.common.kinematics import solver
 from services.common.kinematics.keypoints import frame_poses
 
-__all__ = ["PostConfig", "features_to_trajectories"]
+__all__ = ["FLAT_ANKLE_HEIGHT_M", "PostConfig", "features_to_trajectories", "ground_keypoints"]
 
 _FRAMES = tuple(f for _, f in emb.FEATURE_KEYPOINTS)
 _PAIRS = tuple((p, k) for k, p in enumerate(emb.SMPL_PARENTS) if p >= 0)
+_FEET = (emb.FEATURE_KEYPOINT_NAMES.index("left_foot"), emb.FEATURE_KEYPOINT_NAMES.index("right_foot"))
+FLAT_ANKLE_HEIGHT_M = -emb.FOOT_SOLE_POINTS["heel"][2]
+"""Height of the ``*_ankle_roll_link`` frame (the ``left_foot``/``right_foot`` keypoints) when its
+sole is flat on the floor: 0.037 m, the depth of ``embodiment.FOOT_SOLE_POINTS`` below it."""
 
 
 @dataclass(frozen=True)
@@ -37,11 +57,30 @@ class PostConfig:
     """Clips solved together."""
     weights: solver.TrackingWeights = field(
         default_factory=lambda: solver.TrackingWeights(
-            relative=0.5, direction=0.1, posture=0.01, scale=0.0, floor=1.0, foot_slip=1.0
+            relative=0.5,
+            direction=0.1,
+            posture=0.01,
+            scale=0.0,
+            floor=10.0,
+            foot_slip=10.0,
+            contact_height=3.0,
         )
     )
-    """Costs: keypoint tracking dominates (the targets are robot keypoints already); feet costs are
-    softer than retargeting's because generated feet may touch the floor at a few cm."""
+    """Costs: keypoint tracking dominates (the targets are robot keypoints already); a grounded
+    foot (predicted contact) rests on the floor and stays put, and no sole point goes below it.
+    Measured on a real G1 lifting clip (60 frames): foot_slip 3 leaves the grounded feet sliding
+    at 0.18 m/s on average, 10 at 0.05 m/s; the former floor and foot_slip of 1.0 let clips hover
+    (issue 15)."""
+    constraint_weight: float = 30.0
+    """Per-keypoint weight of a constrained (frame, keypoint) entry; a decoded one weighs 1 (its
+    square, 900, is what one constraint entry counts against one decoded keypoint in the loss).
+    Measured on a real G1 clip lifted 0.3 m with a wrist target 0.3 m off the decoded wrist: 10
+    leaves 7.6 mm on the robot, 30 leaves 2.6 mm, the feet on the floor either way."""
+    ground: bool = True
+    """Shift the decoded keypoints onto the floor by the predicted contacts (``ground_keypoints``)."""
+    ground_smooth_frames: int = 5
+    """Width of the moving average over the per-frame grounding shift (0.25 s at 20 fps), so that
+    contact flicker does not shake the root."""
     options: solver.SolverOptions = field(
         default_factory=lambda: solver.SolverOptions(
             iterations=200, optimise_scale=False, lr_q=0.05, lr_root_pos=0.02
@@ -55,14 +94,54 @@ def _contacts(features: np.ndarray) -> np.ndarray:
     return np.stack([c[..., 0] | c[..., 1], c[..., 2] | c[..., 3]], -1).astype(np.float32)
 
 
+def ground_keypoints(keypoints: np.ndarray, contact: np.ndarray, smooth_frames: int = 5) -> np.ndarray:
+    """Shift a decoded clip vertically so that its grounded feet stand on the floor.
+
+    Per frame, the shift is the height of the lowest grounded foot keypoint above
+    ``FLAT_ANKLE_HEIGHT_M``; frames without a grounded foot interpolate it linearly between their
+    neighbours (held at the ends); a clip with no grounded frame at all takes one shift, its lowest
+    foot over the clip. The shift is smoothed over ``smooth_frames``, then raised where a foot would
+    end below its flat height (no frame below the floor).
+
+    Args:
+        keypoints: (N, 22, 3) decoded keypoints, start frame, m.
+        contact: (N, 2) grounded (left, right) feet, 0/1.
+        smooth_frames: Moving-average width, frames (1: none).
+
+    Returns:
+        (N, 22, 3) shifted keypoints.
+    """
+    feet = keypoints[:, list(_FEET), 2] - FLAT_ANKLE_HEIGHT_M  # (N, 2)
+    lowest = feet.min(axis=1)
+    grounded = contact > 0.5
+    on = grounded.any(axis=1)
+    shift = np.where(grounded, feet, np.inf).min(axis=1)
+    n = len(keypoints)
+    if on.any():
+        idx = np.arange(n)
+        shift = np.interp(idx, idx[on], shift[on])
+    else:
+        shift = np.full(n, lowest.min())
+    w = max(1, min(int(smooth_frames), n))
+    if w > 1:
+        padded = np.concatenate([np.full(w // 2, shift[0]), shift, np.full(w - 1 - w // 2, shift[-1])])
+        shift = np.convolve(padded, np.ones(w) / w, mode="valid")
+    shift = np.minimum(shift, lowest)
+    out = keypoints.copy()
+    out[..., 2] -= shift[:, None]
+    return out
+
+
 def features_to_trajectories(
     features: np.ndarray,
     keypoints: np.ndarray,
     texts: Sequence[str],
     config: PostConfig | None = None,
     hand_state: np.ndarray | None = None,
+    hint: np.ndarray | None = None,
+    hint_mask: np.ndarray | None = None,
 ) -> tuple[list[RobotTrajectory], np.ndarray]:
-    """Solve joint angles and root poses for generated clips.
+    """Solve joint angles and root poses for generated clips (module doc).
 
     Args:
         features: (B, N, 263) raw features (for the contact dims).
@@ -70,6 +149,8 @@ def features_to_trajectories(
         texts: (B,) prompts, stored in the trajectories.
         config: Settings.
         hand_state: optional (B, N, 2) hand open/close schedules.
+        hint: optional (B, N, 22, 3) constraint targets in the start frame, m (the sampling hint).
+        hint_mask: optional (B, N, 22) bool, which entries of ``hint`` are constraints.
 
     Returns:
         ``(trajectories, errors)``: one RobotTrajectory per clip (20 fps, start frame) and the
@@ -77,6 +158,15 @@ def features_to_trajectories(
     """
     cfg = config or PostConfig()
     B, N = keypoints.shape[:2]
+    if (hint is None) != (hint_mask is None):
+        raise ValueError("give both hint and hint_mask, or neither")
+    if hint is not None and hint_mask is not None:
+        hint, hint_mask = np.asarray(hint, np.float64), np.asarray(hint_mask, bool)
+        if hint.shape != (B, N, 22, 3) or hint_mask.shape != (B, N, 22):
+            raise ValueError(
+                f"hint (B, N, 22, 3) and hint_mask (B, N, 22) expected for {keypoints.shape[:2]}, got "
+                f"{hint.shape} and {hint_mask.shape}"
+            )
     L = min(b for b in cfg.buckets if b >= N)
     g = emb.g1()
     qn = g.lock_waist(g.default_pos) if cfg.options.lock_waist else g.default_pos
@@ -86,19 +176,25 @@ def features_to_trajectories(
         rows = list(range(start, min(B, start + cfg.batch_size)))
         S = cfg.batch_size
         target = np.zeros((S, L, 22, 3), np.float32)
+        weight = np.ones((S, L, 22), np.float32)
         mask = np.zeros((S, L), np.float32)
         contact = np.zeros((S, L, 2), np.float32)
         for i in range(S):
             r = rows[i] if i < len(rows) else rows[0]
-            target[i, :N] = keypoints[r]
-            target[i, N:] = keypoints[r, -1]
-            contact[i, :N] = _contacts(features[r])
+            c = _contacts(features[r])
+            kp = ground_keypoints(keypoints[r], c, cfg.ground_smooth_frames) if cfg.ground else keypoints[r]
+            if hint is not None and hint_mask is not None:
+                kp = np.where(hint_mask[r][..., None], hint[r], kp)
+                weight[i, :N] = np.where(hint_mask[r], cfg.constraint_weight, 1.0)
+            target[i, :N] = kp
+            target[i, N:] = kp[-1]
+            contact[i, :N] = c
             if i < len(rows):
                 mask[i, :N] = 1.0
         yaw = heading_angle_np(target)
         problem = solver.TrackingProblem(
             target=jnp.asarray(target),
-            keypoint_weight=jnp.ones((S, 22), jnp.float32),
+            keypoint_weight=jnp.asarray(weight),
             mask=jnp.asarray(mask),
             contact=jnp.asarray(contact),
             log_scale0=jnp.zeros(S, jnp.float32),

@@ -100,6 +100,8 @@ def draw_round(
         out.keypoints.numpy(),
         [s.text for s in samples],
         hand_state=np.stack([s.hand_state for s in samples]),
+        hint=torch.stack([h for h, _ in hints]).numpy(),
+        hint_mask=torch.stack([m for _, m in hints]).numpy(),
     )
     t2 = time.perf_counter()
     clips = screen(trajs, samples, filters=filters)

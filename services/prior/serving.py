@@ -3,8 +3,12 @@
 Nothing here knows about HTTP. ``prepare`` turns a :class:`protos.api_prior.SampleRequest` into
 dense hints, per-row seeds and filters (``InvalidInput`` naming the body field on bad input);
 ``run_batch`` draws every row of several prepared requests in one forward pass per diffusion step
-(same model, preset and length) and F_post's the rows that want trajectories; ``answer`` and
-``answer_npz`` shape one request's share of a batch.
+(same model, preset and length), F_post's the rows that want trajectories — with each request's
+constraints as targets on the robot (``postprocess.features_to_trajectories``) — and judges them:
+the constraint error on the robot's forward kinematics and the filters' verdicts;
+``Prepared.next_round`` and ``merge_outcomes`` replace rejected draws within ``max_draws``;
+``answer`` and ``answer_npz`` shape one request's share. ``serve prior``, ``prior sample`` and the
+web page all come through here (issue 15: one code path).
 """
 
 from __future__ import annotations
@@ -13,12 +17,13 @@ import io
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
 
 from protos.api_prior import (
+    DEFAULT_SAMPLE_FILTERS,
     NPZ_MEDIA_TYPE,
     SAMPLES_NPZ_SCHEMA,
     ConstraintError,
@@ -29,7 +34,7 @@ from protos.api_prior import (
     SampleTimings,
     TrajectoryArrays,
 )
-from protos.embodiment import FEATURE_KEYPOINT_NAMES, JOINT_NAMES
+from protos.embodiment import FEATURE_KEYPOINT_NAMES, FEATURE_KEYPOINTS, JOINT_NAMES
 from protos.errors import InvalidInput
 from protos.motion import FEATURE_FPS
 from protos.trajectory import RobotTrajectory
@@ -46,6 +51,9 @@ __all__ = [
     "answer",
     "answer_npz",
     "filter_result",
+    "kept_flags",
+    "merge_outcomes",
+    "next_round",
     "prepare",
     "row_seed",
     "run_batch",
@@ -87,7 +95,16 @@ class Prepared:
     """(N, 22) bool."""
     constraints: tuple[Constraint, ...]
     filters: tuple[Filter, ...]
+    """Requested and default filters, run on every trajectory."""
     arrived: float = field(default_factory=time.perf_counter)
+    row_offset: int = 0
+    """Index of this round's first draw within the request (its seeds are (seed, row_offset + j))."""
+    rows: int | None = None
+    """Draws in this round; None: ``request.num_samples``."""
+
+    def next_round(self, drawn: int, rows: int) -> Prepared:
+        """The same request drawing ``rows`` more samples after ``drawn`` (replacing rejected ones)."""
+        return replace(self, row_offset=drawn, rows=rows)
 
     @property
     def key(self) -> BatchKey:
@@ -98,7 +115,7 @@ class Prepared:
     @property
     def num_samples(self) -> int:
         """Rows it adds to a batch."""
-        return self.request.num_samples
+        return self.request.num_samples if self.rows is None else self.rows
 
     @property
     def wants_trajectory(self) -> bool:
@@ -106,8 +123,12 @@ class Prepared:
         return "trajectory" in self.request.return_ or bool(self.filters)
 
 
-def _filters(specs: Sequence[object]) -> tuple[Filter, ...]:
+def _filters(specs: Sequence[object], defaults: bool) -> tuple[Filter, ...]:
     out = []
+    named = {spec.name for spec in specs}  # type: ignore[attr-defined]
+    for name in DEFAULT_SAMPLE_FILTERS if defaults else ():
+        if name not in named:
+            out.append(Filter(name))
     for i, spec in enumerate(specs):
         name, params = spec.name, spec.params  # type: ignore[attr-defined]
         if name in NEEDS_INSTANCE:
@@ -151,7 +172,13 @@ def prepare(request: SampleRequest, model: str, max_samples: int) -> Prepared:
             "body.guidance", f"unknown preset {request.guidance!r}; known: {', '.join(PRESETS)}"
         )
     return Prepared(
-        request, model, PRESETS[request.guidance], hint, mask, constraints, _filters(request.filters)
+        request,
+        model,
+        PRESETS[request.guidance],
+        hint,
+        mask,
+        constraints,
+        _filters(request.filters, request.default_filters),
     )
 
 
@@ -168,16 +195,45 @@ class BatchOutcome:
     trajectories: list[RobotTrajectory] | None
     f_post_error_m: np.ndarray | None
     """(S,) mean F_post keypoint error."""
+    robot_error_m: np.ndarray | None
+    """(S,) mean constraint error on the robot trajectory (FK), 0 when unconstrained."""
+    robot_errors: list[list[tuple[float, float]]] | None
+    """Per sample, per constraint: (mean, max) distance on the robot trajectory, m."""
+    verdicts: list[list[FilterVerdict]] | None
+    """Per sample, the filters' verdicts (None: no trajectories)."""
     sample_s: float
     f_post_s: float
+    filters_s: float
+    """Robot constraint errors and filters of this request."""
     batch_samples: int
     batch_requests: int
     started: float
     """perf_counter when its batch started (queue time = started − arrived)."""
 
 
+def _robot_errors(
+    ctx: FilterContext, constraints: Sequence[Constraint]
+) -> tuple[float, list[tuple[float, float]]]:
+    """Distances of the constrained keypoints on the robot (MuJoCo FK of the trajectory).
+
+    Returns the mean over every constrained entry, and (mean, max) per constraint.
+    """
+    per, every = [], []
+    for c in constraints:
+        pos, _ = ctx.keypoint_poses([c.keypoint])
+        target = np.broadcast_to(np.asarray(c.xyz, np.float64), (len(c.frames), 3))
+        d = np.linalg.norm(pos[list(c.frames), 0] - target, axis=-1)
+        per.append((float(d.mean()), float(d.max())))
+        every.append(d)
+    return (float(np.concatenate(every).mean()) if every else 0.0), per
+
+
 def run_batch(pipe: PriorPipeline, items: Sequence[Prepared]) -> list[BatchOutcome]:
-    """Sample every row of ``items`` (one shared key) together, then F_post the rows that want it."""
+    """Sample every row of ``items`` (one shared key) together, then F_post and judge.
+
+    The rows that want trajectories are F_post'ed with their request's constraints, then each
+    request's trajectories are measured (robot constraint errors) and filtered.
+    """
     from services.prior.postprocess import features_to_trajectories
 
     started = time.perf_counter()
@@ -188,7 +244,7 @@ def run_batch(pipe: PriorPipeline, items: Sequence[Prepared]) -> list[BatchOutco
     hint = torch.cat([p.hint[None].expand(p.num_samples, -1, -1, -1) for p in items])
     mask = torch.cat([p.mask[None].expand(p.num_samples, -1, -1) for p in items])
     gens = [
-        torch.Generator().manual_seed(row_seed(p.request.seed, j))
+        torch.Generator().manual_seed(row_seed(p.request.seed, p.row_offset + j))
         for p in items
         for j in range(p.num_samples)
     ]
@@ -208,13 +264,27 @@ def run_batch(pipe: PriorPipeline, items: Sequence[Prepared]) -> list[BatchOutco
     trajs: dict[int, RobotTrajectory] = {}
     post_err: dict[int, float] = {}
     if rows:
-        solved, e = features_to_trajectories(feats[rows], kps[rows], [texts[r] for r in rows])
+        solved, e = features_to_trajectories(
+            feats[rows],
+            kps[rows],
+            [texts[r] for r in rows],
+            hint=hint.numpy()[rows],
+            hint_mask=mask.numpy()[rows],
+        )
         trajs = dict(zip(rows, solved, strict=True))
         post_err = {r: float(e[k].mean()) for k, r in enumerate(rows)}
     f_post_s = time.perf_counter() - t0
     outcomes = []
     for i, p in enumerate(items):
         sl = range(offsets[i], offsets[i + 1])
+        t1 = time.perf_counter()
+        robot: list[tuple[float, list[tuple[float, float]]]] = []
+        verdicts: list[list[FilterVerdict]] = []
+        if p.wants_trajectory:
+            for r in sl:
+                ctx = FilterContext(trajs[r])
+                robot.append(_robot_errors(ctx, p.constraints))
+                verdicts.append([f(ctx) for f in p.filters])
         outcomes.append(
             BatchOutcome(
                 features=feats[sl.start : sl.stop],
@@ -222,14 +292,73 @@ def run_batch(pipe: PriorPipeline, items: Sequence[Prepared]) -> list[BatchOutco
                 control_error_m=err[sl.start : sl.stop],
                 trajectories=[trajs[r] for r in sl] if p.wants_trajectory else None,
                 f_post_error_m=np.array([post_err[r] for r in sl]) if p.wants_trajectory else None,
+                robot_error_m=np.array([m for m, _ in robot]) if p.wants_trajectory else None,
+                robot_errors=[per for _, per in robot] if p.wants_trajectory else None,
+                verdicts=verdicts if p.wants_trajectory else None,
                 sample_s=sample_s,
                 f_post_s=f_post_s,
+                filters_s=time.perf_counter() - t1,
                 batch_samples=len(texts),
                 batch_requests=len(items),
                 started=started,
             )
         )
     return outcomes
+
+
+def kept_flags(outcome: BatchOutcome) -> list[bool]:
+    """Per sample, whether every filter passed (True when no filters ran)."""
+    if outcome.verdicts is None:
+        return [True] * len(outcome.features)
+    return [all_passed(v) for v in outcome.verdicts]
+
+
+def next_round(prepared: Prepared, rounds: Sequence[BatchOutcome]) -> Prepared | None:
+    """The next draw of a request given its rounds so far, or None when it is done.
+
+    Done means ``num_samples`` kept (every sample counts as kept when no filters ran) or
+    ``request.draw_budget`` samples drawn; a later round draws only the missing samples.
+    """
+    if not rounds:
+        return prepared
+    req = prepared.request
+    drawn = sum(len(o.features) for o in rounds)
+    accepted = sum(sum(kept_flags(o)) for o in rounds)
+    if accepted >= req.num_samples or drawn >= req.draw_budget:
+        return None
+    return prepared.next_round(drawn, min(req.num_samples - accepted, req.draw_budget - drawn))
+
+
+def merge_outcomes(outcomes: Sequence[BatchOutcome]) -> BatchOutcome:
+    """Rounds of one request (``Prepared.next_round``) as one outcome, draws in order; times add up."""
+    if len(outcomes) == 1:
+        return outcomes[0]
+    first = outcomes[0]
+
+    def cat(name: str) -> np.ndarray | None:
+        parts = [getattr(o, name) for o in outcomes]
+        return None if parts[0] is None else np.concatenate(parts)
+
+    def join(name: str) -> list | None:  # type: ignore[type-arg]
+        parts = [getattr(o, name) for o in outcomes]
+        return None if parts[0] is None else [x for p in parts for x in p]
+
+    return BatchOutcome(
+        features=np.concatenate([o.features for o in outcomes]),
+        keypoints=np.concatenate([o.keypoints for o in outcomes]),
+        control_error_m=np.concatenate([o.control_error_m for o in outcomes]),
+        trajectories=join("trajectories"),
+        f_post_error_m=cat("f_post_error_m"),
+        robot_error_m=cat("robot_error_m"),
+        robot_errors=join("robot_errors"),
+        verdicts=join("verdicts"),
+        sample_s=sum(o.sample_s for o in outcomes),
+        f_post_s=sum(o.f_post_s for o in outcomes),
+        filters_s=sum(o.filters_s for o in outcomes),
+        batch_samples=max(o.batch_samples for o in outcomes),
+        batch_requests=max(o.batch_requests for o in outcomes),
+        started=first.started,
+    )
 
 
 def trajectory_arrays(traj: RobotTrajectory) -> TrajectoryArrays:
@@ -256,37 +385,52 @@ def filter_result(v: FilterVerdict) -> FilterResult:
     )
 
 
-def _constraint_errors(keypoints: np.ndarray, constraints: Sequence[Constraint]) -> list[ConstraintError]:
+_KEYPOINT_FRAME = dict(FEATURE_KEYPOINTS)
+
+
+def _constraint_errors(
+    keypoints: np.ndarray, constraints: Sequence[Constraint], robot: list[tuple[float, float]] | None
+) -> list[ConstraintError]:
     out = []
     for i, c in enumerate(constraints):
         k = FEATURE_KEYPOINT_NAMES.index(c.keypoint)
         target = np.broadcast_to(np.asarray(c.xyz, np.float64), (len(c.frames), 3))
         d = np.linalg.norm(keypoints[list(c.frames), k] - target, axis=-1)
         out.append(
-            ConstraintError(index=i, keypoint=c.keypoint, mean_m=float(d.mean()), max_m=float(d.max()))
+            ConstraintError(
+                index=i,
+                keypoint=c.keypoint,
+                frame=_KEYPOINT_FRAME[c.keypoint],
+                mean_m=None if robot is None else robot[i][0],
+                max_m=None if robot is None else robot[i][1],
+                decoded_mean_m=float(d.mean()),
+                decoded_max_m=float(d.max()),
+            )
         )
     return out
 
 
 def answer(prepared: Prepared, outcome: BatchOutcome) -> SampleResponse:
-    """The JSON answer of one request (filters run here, on its own trajectories)."""
+    """The JSON answer of one request (its filters ran with its batch, in ``run_batch``)."""
     req = prepared.request
-    t0 = time.perf_counter()
     results = []
-    for j in range(req.num_samples):
-        verdicts: list[FilterVerdict] = []
+    for j in range(len(outcome.features)):
+        verdicts = outcome.verdicts[j] if outcome.verdicts is not None else []
         traj = outcome.trajectories[j] if outcome.trajectories is not None else None
-        if prepared.filters and traj is not None:
-            ctx = FilterContext(traj)
-            verdicts = [f(ctx) for f in prepared.filters]
         results.append(
             SampleResult(
                 index=j,
-                constraint_error_m=float(outcome.control_error_m[j]),
-                constraint_errors=_constraint_errors(outcome.keypoints[j], prepared.constraints),
+                constraint_error_m=None if outcome.robot_error_m is None else float(outcome.robot_error_m[j]),
+                decoded_constraint_error_m=float(outcome.control_error_m[j]),
+                constraint_errors=_constraint_errors(
+                    outcome.keypoints[j],
+                    prepared.constraints,
+                    None if outcome.robot_errors is None else outcome.robot_errors[j],
+                ),
                 f_post_error_m=None if outcome.f_post_error_m is None else float(outcome.f_post_error_m[j]),
                 filters=[filter_result(v) for v in verdicts],
                 kept=all_passed(verdicts) if verdicts else None,
+                rejected_by=[f"{v.name}: {v.reason}" for v in verdicts if not v.passed],
                 trajectory=trajectory_arrays(traj)
                 if traj is not None and "trajectory" in req.return_
                 else None,
@@ -295,11 +439,12 @@ def answer(prepared: Prepared, outcome: BatchOutcome) -> SampleResponse:
             )
         )
     now = time.perf_counter()
+    rejected = sum(1 for r in results if r.kept is False)
     timings = SampleTimings(
         queue_s=max(0.0, outcome.started - prepared.arrived),
         sample_s=outcome.sample_s,
         f_post_s=outcome.f_post_s,
-        filters_s=now - t0,
+        filters_s=outcome.filters_s,
         total_s=now - prepared.arrived,
         batch_samples=outcome.batch_samples,
         batch_requests=outcome.batch_requests,
@@ -311,6 +456,9 @@ def answer(prepared: Prepared, outcome: BatchOutcome) -> SampleResponse:
         num_frames=req.num_frames,
         fps=FEATURE_FPS,
         samples=results,
+        num_accepted=len(results) - rejected,
+        num_rejected=rejected,
+        filters=[f.name for f in prepared.filters] if outcome.verdicts is not None else [],
         timings=timings,
     )
 
@@ -330,7 +478,11 @@ def answer_npz(prepared: Prepared, outcome: BatchOutcome, response: SampleRespon
         "schema": np.array(SAMPLES_NPZ_SCHEMA),
         "fps": np.array(FEATURE_FPS),
         "joint_names": np.array(JOINT_NAMES),
-        "constraint_error_m": outcome.control_error_m.astype(np.float64),
+        "constraint_error_m": np.full(len(outcome.features), np.nan)
+        if outcome.robot_error_m is None
+        else outcome.robot_error_m.astype(np.float64),
+        "decoded_constraint_error_m": outcome.control_error_m.astype(np.float64),
+        "kept": np.array([-1 if s.kept is None else int(s.kept) for s in response.samples]),
         "summary": np.array(json.dumps(summary.model_dump(mode="json"))),
     }
     if outcome.trajectories is not None and "trajectory" in req.return_:

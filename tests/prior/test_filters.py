@@ -131,6 +131,29 @@ def test_root_height_floor() -> None:
     assert Filter("root_height")(FilterContext(standing())).passed
 
 
+def test_grounded_share_of_frames_with_a_sole_on_the_floor() -> None:
+    """Issue 15: the lowest sole within 2 cm of the floor (above or below) on >= 90 % of frames."""
+    g = emb.g1()
+    assert Filter("grounded")(FilterContext(standing())).value == pytest.approx(1.0)
+    v = Filter("grounded")(FilterContext(standing(height=np.full(T, g.default_root_height + 0.3))))
+    assert not v.passed and v.value == 0.0 and "median lowest sole 0.29" in v.reason
+    z = np.full(T, g.default_root_height)
+    z[:5] += 0.1  # 5 of 40 frames in the air: 87.5 % grounded
+    v = Filter("grounded")(FilterContext(standing(height=z)))
+    assert not v.passed and v.value == pytest.approx(35 / 40) and v.threshold == 0.9
+    z[3:5] -= 0.15  # two of them now 5 cm below the floor: not grounded either
+    assert Filter("grounded")(FilterContext(standing(height=z))).value == pytest.approx(35 / 40)
+    z[:3] = g.default_root_height + 0.01  # 1 cm up is on the floor; 38 of 40
+    v = Filter("grounded")(FilterContext(standing(height=z)))
+    assert v.passed and v.value == pytest.approx(38 / 40)
+    jump = Filter("grounded", {"min_share": 0.5, "max_height_m": 0.2})(
+        FilterContext(standing(height=np.full(T, g.default_root_height + 0.15)))
+    )
+    assert jump.passed
+    with pytest.raises(InvalidInput, match="grounded.params.min_share"):
+        Filter("grounded", {"min_share": 2})
+
+
 def test_foot_slip_and_stability() -> None:
     still = FilterContext(standing())
     assert Filter("foot_slip")(still).value == 0.0 and Filter("foot_stability")(still).passed

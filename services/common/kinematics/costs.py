@@ -67,7 +67,8 @@ def absolute_position(
     Args:
         robot: (B, L, K, 3) robot keypoint positions.
         target: (B, L, K, 3) target positions (already scaled).
-        keypoint_weight: (B, K) per-keypoint weights (0 disables a keypoint).
+        keypoint_weight: (B, K) per-keypoint weights (0 disables a keypoint), or (B, L, K) per
+            frame and keypoint (F_post weights the request's constrained entries up).
         mask: (B, L) real frames.
         weight: Cost weight.
         delta: 0 for squared distances; > 0 for the pseudo-Huber loss of ``robust_factor``, m.
@@ -75,7 +76,8 @@ def absolute_position(
     Returns:
         (B, L, K, 3) residual.
     """
-    r = (robot - target) * keypoint_weight[:, None, :, None]
+    kw = keypoint_weight[:, None, :] if keypoint_weight.ndim == 2 else keypoint_weight
+    r = (robot - target) * kw[..., None]
     if delta > 0:
         r = r * robust_factor(jnp.sqrt(jnp.sum((robot - target) ** 2, axis=-1) + 1e-12), delta)[..., None]
     return weight * r * _frame_mask(mask, 4)

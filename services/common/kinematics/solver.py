@@ -169,7 +169,7 @@ class TrackingProblem:
 
     Attributes:
         target: (B, L, K, 3) target positions, unscaled, world frame (z up, floor z = 0), m.
-        keypoint_weight: (B, K) per-keypoint weights.
+        keypoint_weight: (B, K) per-keypoint weights, or (B, L, K) per frame and keypoint.
         mask: (B, L) 1 for real frames, 0 for padding.
         contact: (B, L, 2) source foot contacts (left, right), 0/1.
         log_scale0: (S,) initial (or fixed) log scales; targets of clip b are multiplied by
@@ -298,7 +298,8 @@ def _warm_start(
     scale = jnp.exp(v.log_scale)[p.scale_index]
     target = (p.target * scale[:, None, None, None]).reshape(N, K, 3)
     mask = p.mask.reshape(N)
-    kw = jnp.broadcast_to(p.keypoint_weight[:, None], (B, L, K)).reshape(N, K) * (w.absolute * mask)[:, None]
+    kw3 = p.keypoint_weight[:, None] if p.keypoint_weight.ndim == 2 else p.keypoint_weight
+    kw = jnp.broadcast_to(kw3, (B, L, K)).reshape(N, K) * (w.absolute * mask)[:, None]
     contact_w = p.contact.reshape(N, 2) * (w.contact_height * mask)[:, None]
     floor_w = (w.floor * mask)[:, None]
     posture2 = jnp.broadcast_to(((w.posture * mask) ** 2)[:, None], (N, V - 6)) * lock

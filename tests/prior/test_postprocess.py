@@ -1,0 +1,93 @@
+"""F_post honours the request (issue 15): grounded feet from the predicted contacts, constraints met
+on the robot's own FK — model-free, on a real G1 clip's features."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from protos import embodiment as emb
+from protos.motion import FEATURE_FPS, decode_keypoints_np
+from services.prior.postprocess import FLAT_ANKLE_HEIGHT_M, features_to_trajectories, ground_keypoints
+from services.prior.tasks.geometry import frame_poses_np, sole_points
+
+N = 60
+HOVER_M = 0.3
+WRIST = emb.FEATURE_KEYPOINT_NAMES.index("right_wrist")
+
+
+def _hovering(features: np.ndarray) -> np.ndarray:
+    """The clip lifted ``HOVER_M``: root height (dim 3) and every keypoint's height (feature y)."""
+    f = features.copy()
+    f[:, 3] += HOVER_M
+    f[:, 4:67].reshape(len(f), 21, 3)[:, :, 1] += HOVER_M
+    return f
+
+
+@pytest.fixture(scope="module")
+def hovering(feature_clips) -> tuple[np.ndarray, np.ndarray]:
+    """Features and decoded keypoints of a real lifting clip, hovering ``HOVER_M``."""
+    box = [c for c in feature_clips if "box" in c.texts[0]]
+    f = _hovering(box[0].features[:N])
+    return f, decode_keypoints_np(f[None])[0]
+
+
+def _lowest_sole(t) -> np.ndarray:  # type: ignore[no-untyped-def]
+    return sole_points(t.root_pos, t.root_quat, t.joint_pos).reshape(t.num_frames, 4, 3)[..., 2].min(1)
+
+
+def _grounded_foot_speed(t, features: np.ndarray) -> float:  # type: ignore[no-untyped-def]
+    """Mean horizontal speed of a foot's sole centre over transitions the features call grounded, m/s."""
+    centre = sole_points(t.root_pos, t.root_quat, t.joint_pos).mean(axis=2)[..., :2]  # (T, 2, 2)
+    speed = np.linalg.norm(np.diff(centre, axis=0), axis=-1) * FEATURE_FPS
+    c = features[:, 259:] > 0.5
+    on = np.stack([c[:, :2].any(1), c[:, 2:].any(1)], -1)
+    both = on[1:] & on[:-1]
+    return float(speed[both].mean())
+
+
+def test_ground_keypoints_lands_grounded_feet_and_never_sinks(hovering) -> None:
+    f, kp = hovering
+    assert kp[:, [10, 11], 2].min() > HOVER_M  # the input really hovers
+    contact = np.stack([f[:, 259:261].max(1), f[:, 261:263].max(1)], -1) > 0.5
+    out = ground_keypoints(kp, contact.astype(float), smooth_frames=1)
+    feet = out[:, [10, 11], 2]
+    grounded = feet[contact]
+    assert np.allclose(grounded.min(), FLAT_ANKLE_HEIGHT_M, atol=1e-6)
+    assert feet.min() >= FLAT_ANKLE_HEIGHT_M - 1e-9
+    lowest = np.where(contact, feet, np.inf).min(1)[contact.any(1)]
+    assert np.allclose(lowest, FLAT_ANKLE_HEIGHT_M, atol=1e-6)
+    # no contact predicted at all: lowered until the lowest foot touches the floor once
+    none = ground_keypoints(kp, np.zeros_like(contact, float), smooth_frames=1)
+    assert none[:, [10, 11], 2].min() == pytest.approx(FLAT_ANKLE_HEIGHT_M)
+    assert np.allclose(kp[..., 2] - none[..., 2], kp[:, [10, 11], 2].min() - FLAT_ANKLE_HEIGHT_M)
+
+
+def test_f_post_grounds_a_hovering_clip_and_meets_a_constraint_on_the_robot(hovering) -> None:
+    """Row 0: no constraint, must come down to the floor; row 1: a wrist target 0.3 m off the decoded
+    wrist, which the robot's FK (MuJoCo) must meet within 2 cm, feet still on the floor."""
+    f, kp = hovering
+    feats, kps = np.stack([f, f]), np.stack([kp, kp])
+    hint = np.zeros((2, N, 22, 3))
+    mask = np.zeros((2, N, 22), bool)
+    target = kp[40, WRIST] - np.array([0.0, 0.0, HOVER_M]) + np.array([0.15, -0.1, -0.2])
+    hint[1, 40, WRIST], mask[1, 40, WRIST] = target, True
+    trajs, _ = features_to_trajectories(feats, kps, ["a", "b"], hint=hint, hint_mask=mask)
+    for t in trajs:
+        low = _lowest_sole(t)
+        assert np.mean(np.abs(low) < 0.02) >= 0.9, np.percentile(low, [5, 50, 95])
+        assert low.min() > -0.02
+        assert _grounded_foot_speed(t, f) < 0.1  # m/s: a grounded foot stays put
+        g = emb.g1()
+        assert ((t.joint_pos >= g.pos_lower) & (t.joint_pos <= g.pos_upper)).all()
+    free, held = trajs
+    wrist_free, _ = frame_poses_np(("right_wrist_yaw_link",), free.root_pos, free.root_quat, free.joint_pos)
+    wrist, _ = frame_poses_np(("right_wrist_yaw_link",), held.root_pos, held.root_quat, held.joint_pos)
+    assert np.linalg.norm(wrist[40, 0] - target) < 0.02
+    assert np.linalg.norm(wrist_free[40, 0] - target) > 0.1  # the constraint, not the motion, put it there
+
+
+def test_f_post_rejects_half_a_hint(hovering) -> None:
+    f, kp = hovering
+    with pytest.raises(ValueError, match="hint"):
+        features_to_trajectories(f[None], kp[None], ["a"], hint=np.zeros((1, N, 22, 3)))
