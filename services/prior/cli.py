@@ -7,8 +7,13 @@ import json
 import math
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from protos.errors import InvalidInput
+
+if TYPE_CHECKING:  # pragma: no cover
+    from protos.api_prior import SampleRequest
+    from services.prior.serving import BatchOutcome
 
 __all__ = ["parse_constraint", "register"]
 
@@ -362,7 +367,7 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _sample_request(args: argparse.Namespace) -> object:
+def _sample_request(args: argparse.Namespace) -> SampleRequest:
     """``prior sample``'s arguments as a ``protos.api_prior.SampleRequest`` (the HTTP API's body)."""
     from pydantic import ValidationError
 
@@ -382,11 +387,17 @@ def _sample_request(args: argparse.Namespace) -> object:
         raise InvalidInput("--max-draws", f"must be at least --num-samples ({args.num_samples})")
     if not args.text.strip():
         raise InvalidInput("--text", "must not be empty")
-    cons = [parse_constraint(c, i) for i, c in enumerate(args.constraint)]
-    try:
-        specs = [ConstraintSpec(keypoint=kp, frames=list(fr), xyz=xyz) for kp, fr, xyz in cons]
-    except ValidationError as exc:
-        raise InvalidInput("--constraint", exc.errors()[0]["msg"]) from None
+    if args.seed < 0:
+        raise InvalidInput("--seed", f"must be >= 0, got {args.seed}")
+    specs = []
+    for i, c in enumerate(args.constraint):
+        kp, fr, xyz = parse_constraint(c, i)
+        try:
+            specs.append(ConstraintSpec(keypoint=kp, frames=list(fr), xyz=xyz))
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            where = str(err["loc"][0]) if err["loc"] else "value"
+            raise InvalidInput(f"--constraint[{i}].{where}", err["msg"]) from None
     try:
         return SampleRequest(
             text=args.text,
@@ -415,17 +426,14 @@ def _sample(args: argparse.Namespace) -> int:
     from services.prior.serving import answer, merge_outcomes, next_round, prepare, run_batch
 
     req = _sample_request(args)
-    if args.seed < 0:
-        raise InvalidInput("--seed", f"must be >= 0, got {args.seed}")
     try:
-        prepared = prepare(req, args.checkpoint.name, req.num_samples)  # type: ignore[attr-defined]
+        prepared = prepare(req, args.checkpoint.name, req.num_samples)
     except InvalidInput as exc:
-        flag = {"body.filters": "--filter", "body.constraints": "--constraint"}
-        raise InvalidInput(
-            next((v for k, v in flag.items() if exc.field.startswith(k)), exc.field), exc.reason
-        ) from None
+        m = re.match(r"^body\.(constraints|filters)\.(\d+)(.*)$", exc.field)
+        flag = f"--{m[1][:-1]}[{m[2]}]{m[3]}" if m else exc.field
+        raise InvalidInput(flag, exc.reason) from None
     pipe = load_pipeline(args.checkpoint)
-    rounds = []
+    rounds: list[BatchOutcome] = []
     while (part := next_round(prepared, rounds)) is not None:
         rounds.extend(run_batch(pipe, [part]))
     outcome = merge_outcomes(rounds)

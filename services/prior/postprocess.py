@@ -11,7 +11,8 @@ Two things make the output honour what was asked rather than what was decoded (i
   ``PostConfig.constraint_weight`` times a decoded keypoint, so the robot's own FK is pulled onto
   them; every other entry keeps tracking the decoded keypoints (the prior's motion).
 * **Feet from the predicted contacts.** The four contact dims of the features say which foot is
-  grounded on which frame. Before the solve the decoded keypoints are shifted vertically
+  grounded on which frame (``foot_contacts``; a frame they leave empty takes its lower foot when
+  that foot stands still). Before the solve the decoded keypoints are shifted vertically
   (:func:`ground_keypoints`) so that a grounded foot's ankle sits at its flat-sole height and no
   foot goes below it — a clip the model generated hovering comes down to the floor; the solver then
   holds grounded soles on the floor (``contact_height``), still (``foot_slip``) and never below it
@@ -31,13 +32,25 @@ import jax.numpy as jnp
 import numpy as np
 
 from protos import embodiment as emb
-from protos.motion import FEATURE_FPS, FEATURE_SLICES, MAX_FRAMES, heading_angle_np
+from protos.motion import (
+    FEATURE_FPS,
+    FEATURE_SLICES,
+    FOOT_CONTACT_SPEED_MPS,
+    MAX_FRAMES,
+    heading_angle_np,
+)
 from protos.rotations import mat_to_quat_np, rot_z_np
 from protos.trajectory import RobotTrajectory
 from services.common.kinematics import solver
 from services.common.kinematics.keypoints import frame_poses
 
-__all__ = ["FLAT_ANKLE_HEIGHT_M", "PostConfig", "features_to_trajectories", "ground_keypoints"]
+__all__ = [
+    "FLAT_ANKLE_HEIGHT_M",
+    "PostConfig",
+    "features_to_trajectories",
+    "foot_contacts",
+    "ground_keypoints",
+]
 
 _FRAMES = tuple(f for _, f in emb.FEATURE_KEYPOINTS)
 _PAIRS = tuple((p, k) for k, p in enumerate(emb.SMPL_PARENTS) if p >= 0)
@@ -78,6 +91,9 @@ class PostConfig:
     leaves 7.6 mm on the robot, 30 leaves 2.6 mm, the feet on the floor either way."""
     ground: bool = True
     """Shift the decoded keypoints onto the floor by the predicted contacts (``ground_keypoints``)."""
+    fill_still_contacts: bool = True
+    """Count a still lower foot as grounded where the features predict no contact
+    (``foot_contacts``)."""
     ground_smooth_frames: int = 5
     """Width of the moving average over the per-frame grounding shift (0.25 s at 20 fps), so that
     contact flicker does not shake the root."""
@@ -89,9 +105,35 @@ class PostConfig:
     """Solver settings."""
 
 
-def _contacts(features: np.ndarray) -> np.ndarray:
+def foot_contacts(features: np.ndarray, keypoints: np.ndarray, fill_still: bool = True) -> np.ndarray:
+    """Grounded (left, right) feet per frame: the features' contact dims, filled in where they say none.
+
+    A foot is grounded where either of its two contact dims (heel, toe) is above 0.5. With
+    ``fill_still``, a frame where neither foot is predicted grounded takes its lower foot as
+    grounded if that foot moves slower than ``FOOT_CONTACT_SPEED_MPS`` (the feature encoder's own
+    contact rule, without its height test: the height is what grounding fixes). The demo prior
+    predicts contact on 0-39 % of the frames of a punching clip whose feet stand still; without
+    the fill its robot stood on the floor on 55-66 % of frames.
+
+    Args:
+        features: (N, 263) raw features.
+        keypoints: (N, 22, 3) decoded keypoints, m.
+        fill_still: Fill frames without a predicted contact (module doc).
+
+    Returns:
+        (N, 2) float 0/1.
+    """
     c = features[..., FEATURE_SLICES["contact"]] > 0.5
-    return np.stack([c[..., 0] | c[..., 1], c[..., 2] | c[..., 3]], -1).astype(np.float32)
+    out = np.stack([c[..., 0] | c[..., 1], c[..., 2] | c[..., 3]], -1)
+    if fill_still and len(keypoints) > 1:
+        feet = keypoints[:, list(_FEET)]  # (N, 2, 3)
+        step = np.linalg.norm(np.diff(feet, axis=0), axis=-1) * FEATURE_FPS  # (N - 1, 2)
+        speed = np.concatenate([step[:1], np.maximum(step[1:], step[:-1]), step[-1:]])
+        lower = np.argmin(feet[..., 2], axis=1)
+        idx = np.arange(len(feet))
+        fill = ~out.any(axis=1) & (speed[idx, lower] < FOOT_CONTACT_SPEED_MPS)
+        out[idx[fill], lower[fill]] = True
+    return out.astype(np.float32)
 
 
 def ground_keypoints(keypoints: np.ndarray, contact: np.ndarray, smooth_frames: int = 5) -> np.ndarray:
@@ -181,7 +223,7 @@ def features_to_trajectories(
         contact = np.zeros((S, L, 2), np.float32)
         for i in range(S):
             r = rows[i] if i < len(rows) else rows[0]
-            c = _contacts(features[r])
+            c = foot_contacts(features[r], keypoints[r], cfg.fill_still_contacts)
             kp = ground_keypoints(keypoints[r], c, cfg.ground_smooth_frames) if cfg.ground else keypoints[r]
             if hint is not None and hint_mask is not None:
                 kp = np.where(hint_mask[r][..., None], hint[r], kp)

@@ -23,6 +23,7 @@ from protos.api_prior import GuidanceName
 from protos.tasks import TASK_NAMES
 from services.prior.app import create_app
 from services.prior.guidance import PRESETS
+from services.prior.tasks.geometry import frame_poses_np
 from tests.prior.server_env import settings_for
 
 TOKEN = "t" * 32
@@ -81,10 +82,24 @@ def test_sample_json_and_npz(client: TestClient) -> None:
     traj = s["trajectory"]
     assert np.asarray(traj["joint_pos"]).shape == (40, 29) and np.asarray(traj["root_quat"]).shape == (40, 4)
     (err,) = s["constraint_errors"]
-    assert err["keypoint"] == "right_wrist" and err["mean_m"] == pytest.approx(s["constraint_error_m"])
-    assert err["mean_m"] < 0.05  # guided onto the target
-    assert [v["name"] for v in s["filters"]] == ["root_height", "joint_limits"]
+    assert err["keypoint"] == "right_wrist" and err["frame"] == "right_wrist_yaw_link"
+    assert err["mean_m"] == pytest.approx(s["constraint_error_m"])
+    assert err["decoded_mean_m"] == pytest.approx(s["decoded_constraint_error_m"])
+    # the robot's error, by MuJoCo FK of the returned trajectory
+    pos, _ = frame_poses_np(
+        ("right_wrist_yaw_link",),
+        np.asarray(traj["root_pos"]),
+        np.asarray(traj["root_quat"]),
+        np.asarray(traj["joint_pos"]),
+    )
+    robot = float(np.linalg.norm(pos[30, 0] - PUNCH["xyz"]))
+    assert s["constraint_error_m"] == pytest.approx(robot, abs=1e-6)
+    assert err["mean_m"] < 0.05  # F_post put the robot's wrist on the target
+    assert [v["name"] for v in s["filters"]] == ["grounded", "root_height", "joint_limits"]  # default first
+    assert out["filters"] == ["grounded", "root_height", "joint_limits"]
     assert s["kept"] == all(v["passed"] for v in s["filters"])
+    assert s["rejected_by"] == [f"{v['name']}: {v['reason']}" for v in s["filters"] if not v["passed"]]
+    assert out["num_accepted"] + out["num_rejected"] == 2
     assert s["features"] is None and s["f_post_error_m"] is not None
     assert out["timings"]["batch_samples"] == 2
 
@@ -92,10 +107,44 @@ def test_sample_json_and_npz(client: TestClient) -> None:
     assert npz.status_code == 200 and npz.headers["content-type"] == "application/x-npz"
     z = np.load(io.BytesIO(npz.content))
     assert str(z["schema"]) == "dreamctl.prior_samples/1"
+    assert z["constraint_error_m"][0] == pytest.approx(s["constraint_error_m"], abs=1e-6)
+    assert z["decoded_constraint_error_m"][0] == pytest.approx(s["decoded_constraint_error_m"], abs=1e-6)
+    assert z["kept"].tolist() == [int(x["kept"]) for x in out["samples"]]
     assert z["joint_pos"].shape == (2, 40, 29) and z["keypoints"].shape == (2, 40, 22, 3)
     np.testing.assert_allclose(z["keypoints"][0], s["keypoints"], atol=1e-5)  # same seed, same draw
     summary = json.loads(str(z["summary"]))
     assert summary["samples"][0]["trajectory"] is None and summary["samples"][0]["filters"]
+
+
+def test_rejected_draws_are_replaced_within_max_draws(client: TestClient) -> None:
+    """A filter nothing passes: every draw is rejected, saying why, and the budget bounds the draws."""
+    never = {"name": "grounded", "params": {"max_height_m": 1e-9, "min_share": 1.0}}
+    body = {"text": "a person waves", "length_s": 2.0, "num_samples": 2, "max_draws": 3, "filters": [never]}
+    out = client.post("/v1/samples", json=body).json()
+    assert len(out["samples"]) == 3 and out["num_accepted"] == 0 and out["num_rejected"] == 3
+    assert out["filters"] == ["joint_limits", "grounded"]  # the request's grounded replaces the default
+    assert all(s["kept"] is False and s["rejected_by"][0].startswith("grounded: ") for s in out["samples"])
+    assert [s["index"] for s in out["samples"]] == [0, 1, 2]
+    always = {"name": "grounded", "params": {"max_height_m": 10.0}}
+    out = client.post("/v1/samples", json=body | {"filters": [always]}).json()
+    assert len(out["samples"]) == 2 and out["num_accepted"] == 2 and out["num_rejected"] == 0
+    # opting out of the default filters: no filters, and without "trajectory" no F_post either
+    bare = {"text": "a person waves", "length_s": 2.0, "default_filters": False, "return": ["keypoints"]}
+    out = client.post("/v1/samples", json=bare).json()
+    (s,) = out["samples"]
+    assert out["filters"] == [] and s["kept"] is None and s["filters"] == []
+    assert s["constraint_error_m"] is None and s["f_post_error_m"] is None
+
+
+def test_replacement_draws_are_new_samples(client: TestClient) -> None:
+    """Round 2 draws with seeds (seed, 2), (seed, 3): not the rejected ones again."""
+    never = {"name": "grounded", "params": {"max_height_m": 1e-9, "min_share": 1.0}}
+    body = {"text": "a person waves", "length_s": 2.0, "seed": 5, "filters": [never]}
+    one = client.post("/v1/samples", json=body | {"num_samples": 4, "max_draws": 4}).json()
+    two = client.post("/v1/samples", json=body | {"num_samples": 2, "max_draws": 4}).json()
+    kp1 = np.asarray([s["keypoints"] for s in one["samples"]])
+    kp2 = np.asarray([s["keypoints"] for s in two["samples"]])
+    np.testing.assert_allclose(kp2, kp1, atol=1e-4)  # draws 0..3 either way
 
 
 def _bad(**edit: Any) -> dict[str, Any]:
@@ -132,6 +181,8 @@ BAD = [
     ),
     ("space", _bad(constraints=[PUNCH | {"space": "world"}]), "body.constraints.0.space"),
     ("extra field", _bad(temperature=2), "body.temperature"),
+    ("draws below samples", _bad(num_samples=3, max_draws=2), "body.max_draws"),
+    ("too many draws", _bad(max_draws=65), "body.max_draws"),
 ]
 
 
@@ -158,7 +209,13 @@ def test_non_finite_numbers_are_422(client: TestClient, literal: str) -> None:
 
 def test_concurrent_requests_share_one_pass_and_match_solo(tiny_checkpoint: Path, tmp_path: Path) -> None:
     app = create_app(settings_for(tmp_path, tiny_checkpoint, batch_window_ms=300))
-    body = {"text": "a person walks", "length_s": 1.5, "num_samples": 2, "return": ["keypoints"]}
+    body = {
+        "text": "a person walks",
+        "length_s": 1.5,
+        "num_samples": 2,
+        "return": ["keypoints"],
+        "default_filters": False,  # the sampler's batching alone
+    }
 
     async def go() -> tuple[list[httpx.Response], httpx.Response, str]:
         async with running(app) as c:
@@ -191,7 +248,7 @@ def test_full_queue_answers_429_with_retry_after(tiny_checkpoint: Path, tmp_path
     app = create_app(
         settings_for(tmp_path, tiny_checkpoint, batch_window_ms=500, max_queue=1, retry_after_s=7)
     )
-    body = {"text": "a person walks", "length_s": 1.0, "return": ["keypoints"]}
+    body = {"text": "a person walks", "length_s": 1.0, "return": ["keypoints"], "default_filters": False}
 
     async def go() -> list[httpx.Response]:
         async with running(app) as c:

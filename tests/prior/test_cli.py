@@ -12,6 +12,7 @@ from protos import embodiment
 from protos.trajectory import RobotTrajectory
 from services.cli import main
 from services.prior.cli import parse_constraint
+from services.prior.tasks.geometry import frame_poses_np
 
 
 def test_sample_writes_trajectories_meeting_the_constraint(tiny_checkpoint: Path, tmp_path: Path) -> None:
@@ -34,16 +35,25 @@ def test_sample_writes_trajectories_meeting_the_constraint(tiny_checkpoint: Path
     ]
     assert main(argv) == 0
     summary = json.loads((out / "samples.json").read_text())
-    assert len(summary["samples"]) == 2
+    assert len(summary["samples"]) == 2 and summary["filters"] == ["grounded", "joint_limits"]
+    assert summary["num_accepted"] + summary["num_rejected"] == 2
     g = embodiment.g1()
     wrist = embodiment.FEATURE_KEYPOINT_NAMES.index("right_wrist")
-    for i in range(2):
+    target = np.array([0.5, -0.05, 1.0])
+    for i, s in enumerate(summary["samples"]):
         traj = RobotTrajectory.load(out / f"sample_{i:02d}.npz")
         assert traj.num_frames == 60 and traj.fps == 20.0
         assert ((traj.joint_pos >= g.pos_lower - 1e-9) & (traj.joint_pos <= g.pos_upper + 1e-9)).all()
+        # the reported error is the robot's: MuJoCo FK of the written file gives the same number
+        pos, _ = frame_poses_np(("right_wrist_yaw_link",), traj.root_pos, traj.root_quat, traj.joint_pos)
+        robot = float(np.linalg.norm(pos[30, 0] - target))
+        assert s["constraint_error_m"] == pytest.approx(robot, abs=1e-6)
+        assert s["constraint_errors"][0]["frame"] == "right_wrist_yaw_link"
+        assert robot < 0.05  # F_post puts the robot's wrist on the target
         with np.load(out / f"sample_{i:02d}_features.npz") as f:
-            err = np.linalg.norm(f["keypoints"][30, wrist] - np.array([0.5, -0.05, 1.0]))
-        assert err < 0.15  # the filter threshold of the paper's appendix
+            decoded = float(np.linalg.norm(f["keypoints"][30, wrist] - target))
+        assert s["decoded_constraint_error_m"] == pytest.approx(decoded, abs=1e-5)
+        assert s["kept"] is (not s["rejected_by"])
 
 
 def test_constraint_syntax() -> None:
@@ -55,8 +65,13 @@ def test_constraint_syntax() -> None:
     ("extra", "field"),
     [
         (["--constraint", "right_wrist:100"], "--constraint[0]"),
-        (["--constraint", "nose:10:0,0,0"], "constraints.0.keypoint"),
-        (["--constraint", "pelvis:500:0,0,0"], "constraints.0.frames"),
+        (["--constraint", "nose:10:0,0,0"], "--constraint[0].keypoint"),
+        (["--constraint", "pelvis:500:0,0,0"], "--constraint[0].frames"),
+        (["--length-s", "2", "--constraint", "pelvis:50:0,0,0.7"], "--constraint[0].frames"),
+        (["--num-samples", "17"], "--num-samples"),
+        (["--num-samples", "3", "--max-draws", "2"], "--max-draws"),
+        (["--filter", "vibes"], "--filter[0].name"),
+        (["--filter", "target_error"], "--filter[0].name"),
         (["--constraint", "pelvis:5:0,nan,0"], "--constraint[0]"),
         (["--length-s", "11"], "--length-s"),
         (["--num-samples", "0"], "--num-samples"),

@@ -150,7 +150,7 @@ def test_grounded_share_of_frames_with_a_sole_on_the_floor() -> None:
         FilterContext(standing(height=np.full(T, g.default_root_height + 0.15)))
     )
     assert jump.passed
-    with pytest.raises(InvalidInput, match="grounded.params.min_share"):
+    with pytest.raises(InvalidInput, match=r"grounded\.params\.min_share"):
         Filter("grounded", {"min_share": 2})
 
 
