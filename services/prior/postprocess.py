@@ -12,7 +12,8 @@ Two things make the output honour what was asked rather than what was decoded (i
   them; every other entry keeps tracking the decoded keypoints (the prior's motion).
 * **Feet from the predicted contacts.** The four contact dims of the features say which foot is
   grounded on which frame (``foot_contacts``; a frame they leave empty takes its lower foot when
-  that foot stands still). Before the solve the decoded keypoints are shifted vertically
+  that foot stands still, or always for a clip in ``stance`` — what a free request judged by the
+  ``grounded`` filter gets). Before the solve the decoded keypoints are shifted vertically
   (:func:`ground_keypoints`) so that a grounded foot's ankle sits at its flat-sole height and no
   foot goes below it — a clip the model generated hovering comes down to the floor; the solver then
   holds grounded soles on the floor (``contact_height``), still (``foot_slip``) and never below it
@@ -105,33 +106,38 @@ class PostConfig:
     """Solver settings."""
 
 
-def foot_contacts(features: np.ndarray, keypoints: np.ndarray, fill_still: bool = True) -> np.ndarray:
+def foot_contacts(
+    features: np.ndarray, keypoints: np.ndarray, fill_still: bool = True, stance: bool = False
+) -> np.ndarray:
     """Grounded (left, right) feet per frame: the features' contact dims, filled in where they say none.
 
-    A foot is grounded where either of its two contact dims (heel, toe) is above 0.5. With
-    ``fill_still``, a frame where neither foot is predicted grounded takes its lower foot as
-    grounded if that foot moves slower than ``FOOT_CONTACT_SPEED_MPS`` (the feature encoder's own
-    contact rule, without its height test: the height is what grounding fixes). The demo prior
-    predicts contact on 0-39 % of the frames of a punching clip whose feet stand still; without
-    the fill its robot stood on the floor on 55-66 % of frames.
+    A foot is grounded where either of its two contact dims (heel, toe) is above 0.5. A frame where
+    neither foot is predicted grounded takes its lower foot as grounded: always with ``stance`` (a
+    motion that keeps a foot on the floor, what the ``grounded`` filter asks of free requests), and
+    with ``fill_still`` when that foot moves slower than ``FOOT_CONTACT_SPEED_MPS`` (the feature
+    encoder's own contact rule, without its height test: the height is what grounding fixes).
+    Measured on the demo prior (``right_wrist:100:0.5,-0.05,1.0``, 4 samples): it predicts contact
+    on 0-39 % of frames and its decoded feet move at 1-1.8 m/s (median) where it predicts none, so
+    the still rule alone left the robot on the floor on 55-74 % of frames.
 
     Args:
         features: (N, 263) raw features.
         keypoints: (N, 22, 3) decoded keypoints, m.
-        fill_still: Fill frames without a predicted contact (module doc).
+        fill_still: Fill frames without a predicted contact with a still lower foot.
+        stance: Fill every frame without a predicted contact with its lower foot.
 
     Returns:
         (N, 2) float 0/1.
     """
     c = features[..., FEATURE_SLICES["contact"]] > 0.5
     out = np.stack([c[..., 0] | c[..., 1], c[..., 2] | c[..., 3]], -1)
-    if fill_still and len(keypoints) > 1:
+    if (fill_still or stance) and len(keypoints) > 1:
         feet = keypoints[:, list(_FEET)]  # (N, 2, 3)
         step = np.linalg.norm(np.diff(feet, axis=0), axis=-1) * FEATURE_FPS  # (N - 1, 2)
         speed = np.concatenate([step[:1], np.maximum(step[1:], step[:-1]), step[-1:]])
         lower = np.argmin(feet[..., 2], axis=1)
         idx = np.arange(len(feet))
-        fill = ~out.any(axis=1) & (speed[idx, lower] < FOOT_CONTACT_SPEED_MPS)
+        fill = ~out.any(axis=1) & ((speed[idx, lower] < FOOT_CONTACT_SPEED_MPS) | stance)
         out[idx[fill], lower[fill]] = True
     return out.astype(np.float32)
 
@@ -182,6 +188,7 @@ def features_to_trajectories(
     hand_state: np.ndarray | None = None,
     hint: np.ndarray | None = None,
     hint_mask: np.ndarray | None = None,
+    stance: Sequence[bool] | None = None,
 ) -> tuple[list[RobotTrajectory], np.ndarray]:
     """Solve joint angles and root poses for generated clips (module doc).
 
@@ -193,6 +200,8 @@ def features_to_trajectories(
         hand_state: optional (B, N, 2) hand open/close schedules.
         hint: optional (B, N, 22, 3) constraint targets in the start frame, m (the sampling hint).
         hint_mask: optional (B, N, 22) bool, which entries of ``hint`` are constraints.
+        stance: optional (B,) whether clip b keeps a foot on the floor on every frame
+            (``foot_contacts``); False for all by default.
 
     Returns:
         ``(trajectories, errors)``: one RobotTrajectory per clip (20 fps, start frame) and the
@@ -223,7 +232,9 @@ def features_to_trajectories(
         contact = np.zeros((S, L, 2), np.float32)
         for i in range(S):
             r = rows[i] if i < len(rows) else rows[0]
-            c = foot_contacts(features[r], keypoints[r], cfg.fill_still_contacts)
+            c = foot_contacts(
+                features[r], keypoints[r], cfg.fill_still_contacts, bool(stance[r]) if stance else False
+            )
             kp = ground_keypoints(keypoints[r], c, cfg.ground_smooth_frames) if cfg.ground else keypoints[r]
             if hint is not None and hint_mask is not None:
                 kp = np.where(hint_mask[r][..., None], hint[r], kp)

@@ -118,6 +118,16 @@ class Prepared:
         return self.request.num_samples if self.rows is None else self.rows
 
     @property
+    def stance(self) -> bool:
+        """Whether F_post keeps a foot on the floor on every frame.
+
+        True when the default ``grounded`` filter judges the request (it neither opted out nor gave
+        ``grounded`` its own parameters).
+        """
+        named = {f.name for f in self.request.filters}
+        return self.request.default_filters and "grounded" not in named
+
+    @property
     def wants_trajectory(self) -> bool:
         """Whether F_post runs for it."""
         return "trajectory" in self.request.return_ or bool(self.filters)
@@ -259,6 +269,7 @@ def run_batch(pipe: PriorPipeline, items: Sequence[Prepared]) -> list[BatchOutco
     sample_s = time.perf_counter() - started
     feats, kps, err = out.features.numpy(), out.keypoints.numpy(), out.control_error_m.numpy()
     offsets = np.cumsum([0] + [p.num_samples for p in items])
+    stance = [p.stance for p in items for _ in range(p.num_samples)]
     rows = [r for i, p in enumerate(items) if p.wants_trajectory for r in range(offsets[i], offsets[i + 1])]
     t0 = time.perf_counter()
     trajs: dict[int, RobotTrajectory] = {}
@@ -270,6 +281,7 @@ def run_batch(pipe: PriorPipeline, items: Sequence[Prepared]) -> list[BatchOutco
             [texts[r] for r in rows],
             hint=hint.numpy()[rows],
             hint_mask=mask.numpy()[rows],
+            stance=[stance[r] for r in rows],
         )
         trajs = dict(zip(rows, solved, strict=True))
         post_err = {r: float(e[k].mean()) for k, r in enumerate(rows)}

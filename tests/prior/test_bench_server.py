@@ -26,6 +26,9 @@ def test_bench_prints_the_summary_last(tiny_checkpoint: Path, capsys: pytest.Cap
     )
     summary = bench_prior_server(cfg)
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert set(last) == {"p50_ms", "p99_ms", "served_samples_per_s", "offline_samples_per_s", "ratio"}
+    keys = {"p50_ms", "p99_ms", "served_samples_per_s", "offline_samples_per_s", "ratio"}
+    assert set(last) == keys | {"robot_control_l2_m", "decoded_control_l2_m"}
+    assert last["robot_control_l2_m"] is None  # no trajectories asked for: no robot figure
+    assert last["decoded_control_l2_m"] > 0
     assert last == pytest.approx(summary)
     assert 0 < last["p50_ms"] <= last["p99_ms"] and last["ratio"] > 0

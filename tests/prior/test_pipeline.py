@@ -110,7 +110,10 @@ def test_bench_prior_prints_the_summary_line(tiny_checkpoint: Path, capsys: pyte
     assert set(lines[0]["control_l2_by_prompt_m"]) == {"pelvis_trajectory", "right_wrist_keyframe"}
     assert lines[-1] == summary
     keys = {"omnicontrol_s_per_sample", "fast_s_per_sample", "speedup", "omnicontrol_control_l2_m"}
+    keys |= {"fast_robot_control_l2_m", "omnicontrol_robot_control_l2_m"}  # issue 15: on the robot
     assert keys | {"fast_control_l2_m", "l2_ratio"} <= set(summary)
+    assert set(lines[1]["robot_control_l2_by_prompt_m"]) == {"pelvis_trajectory", "right_wrist_keyframe"}
+    assert lines[1]["f_post_s_per_sample"] > 0
     assert summary["speedup"] > 0 and all(v == v for v in summary.values())  # no NaN
 
 

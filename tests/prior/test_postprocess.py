@@ -8,7 +8,13 @@ import pytest
 
 from protos import embodiment as emb
 from protos.motion import FEATURE_FPS, decode_keypoints_np
-from services.prior.postprocess import FLAT_ANKLE_HEIGHT_M, features_to_trajectories, ground_keypoints
+from services.common.kinematics import solver
+from services.prior.postprocess import (
+    FLAT_ANKLE_HEIGHT_M,
+    features_to_trajectories,
+    foot_contacts,
+    ground_keypoints,
+)
 from services.prior.tasks.geometry import frame_poses_np, sole_points
 
 N = 60
@@ -85,6 +91,30 @@ def test_f_post_grounds_a_hovering_clip_and_meets_a_constraint_on_the_robot(hove
     wrist, _ = frame_poses_np(("right_wrist_yaw_link",), held.root_pos, held.root_quat, held.joint_pos)
     assert np.linalg.norm(wrist[40, 0] - target) < 0.02
     assert np.linalg.norm(wrist_free[40, 0] - target) > 0.1  # the constraint, not the motion, put it there
+    # compile-once: other constraints (or none) on the same shapes reuse the compiled solver
+    traced = solver.trace_count()
+    hint[0, 10:50, 0], mask[0, 10:50, 0] = (0.2, 0.0, 0.7), True
+    features_to_trajectories(feats, kps, ["a", "b"], hint=hint, hint_mask=mask)
+    features_to_trajectories(feats, kps, ["a", "b"])
+    assert solver.trace_count() == traced
+
+
+def test_foot_contacts_fill_frames_without_a_predicted_contact() -> None:
+    """Predicted contacts first; where none: a still lower foot, or (stance) the lower foot anyway."""
+    n = 20
+    kp = np.zeros((n, 22, 3))
+    kp[:, 10] = [0.0, 0.1, 0.3]  # left foot: still, lower
+    kp[:, 11] = [0.0, -0.1, 0.4]
+    kp[10:, 10, 0] = np.arange(10) * 0.1  # from frame 10 the left foot moves at 2 m/s
+    feats = np.zeros((n, 263))
+    feats[:3, 261] = 1.0  # right heel predicted down on frames 0-2
+    c = foot_contacts(feats, kp, fill_still=False)
+    assert c[:3].tolist() == [[0, 1]] * 3 and not c[3:].any()
+    still = foot_contacts(feats, kp)
+    assert still[:3].tolist() == [[0, 1]] * 3  # a predicted contact is left as it is
+    assert still[3:9, 0].all() and not still[11:, 0].any() and not still[3:, 1].any()
+    stance = foot_contacts(feats, kp, stance=True)
+    assert stance[3:, 0].all() and not stance[3:, 1].any()
 
 
 def test_f_post_rejects_half_a_hint(hovering) -> None:
