@@ -80,7 +80,11 @@ def test_f_post_turns_real_features_into_a_trajectory(feature_clips) -> None:
     g = embodiment.g1()
     for t in trajs:
         assert ((t.joint_pos >= g.pos_lower - 1e-9) & (t.joint_pos <= g.pos_upper + 1e-9)).all()
-    assert err.mean() < 0.03, err.mean()
+    # Issue 15 trade-off, measured: F_post now pins grounded feet (foot_slip 10) and grounds them
+    # (contact_height 10), while this walking clip's contact labels let a "grounded" foot move at up
+    # to 0.5 m/s, so the robot lags the decoded walk: mean 0.094 m (foot_slip 3: 0.055 m; before
+    # issue 15, with feet costs of 1: < 0.03 m). The bound keeps the motion tracked, not pinned still.
+    assert err.mean() < 0.12, err.mean()
 
 
 def test_omnicontrol_step_follows_calc_grad_scale() -> None:
