@@ -151,14 +151,16 @@ def run_on_sim_robot(
     if video is not None:
         sim_cmd += ["--video", str(video)]
     monitor = SkillMonitor(goal_time_s=spec.goal_time_s or 0.0, window_s=window_s)
+    horizon_s = spec.episode_s + after_s
     lock = threading.Lock()
     t0: list[float] = []
 
     def on_state(sample: zenoh.Sample) -> None:
         state = decode_state(sample.payload.to_bytes())
         with lock:
-            if t0:
-                monitor.add(time.monotonic() - t0[0], state)
+            t = time.monotonic() - t0[0] if t0 else -1.0
+            if 0.0 <= t <= horizon_s:  # the run's own window, not the ramp-out after the stop
+                monitor.add(t, state)
 
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("peer"))
@@ -194,7 +196,7 @@ def run_on_sim_robot(
                 time.sleep(0.02)
             with lock:
                 t0.append(time.monotonic())
-            end = t0[0] + spec.episode_s + after_s
+            end = t0[0] + horizon_s
             while time.monotonic() < end:
                 status = _check(http.get("/v1/status"), "GET /v1/status")
                 time.sleep(min(1.0, max(0.05, end - time.monotonic())))
@@ -215,7 +217,7 @@ def run_on_sim_robot(
         for f in logs.values():
             f.close()
     outcome = monitor.outcome().to_json()
-    outcome["covered_s"] = spec.episode_s + after_s
+    outcome["covered_s"] = horizon_s
     outcome["still_running"] = status.get("mode") == "running"
     return RunResult(target=[float(x) for x in target], outcome=outcome, status=status)
 
