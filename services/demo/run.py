@@ -13,8 +13,6 @@ from __future__ import annotations
 import io
 import json
 import logging
-import socket
-import subprocess
 import time
 import zipfile
 from collections.abc import Callable
@@ -71,12 +69,6 @@ class StageRecord:
 
     wall_s: float = 0.0
     data: dict[str, Any] = field(default_factory=dict)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _check(resp: httpx.Response, what: str) -> dict[str, Any]:
@@ -379,22 +371,6 @@ class DemoRun:
         return {"path": str(path)}
 
     # ------------------------------------------------------------------ helpers
-
-    def _wait_healthy(self, http: httpx.Client, procs: dict[str, subprocess.Popen], limit_s: float) -> None:
-        deadline = time.monotonic() + limit_s
-        while time.monotonic() < deadline:
-            for name, proc in procs.items():
-                if proc.poll() is not None:
-                    raise DemoError(
-                        f"{name} exited with {proc.returncode} (see {self.dir / (name + '.log')})"
-                    )
-            try:
-                if http.get("/healthz").status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.5)
-        raise DemoError(f"the gateway was not healthy within {limit_s:.0f} s")
 
     def _render(self, traj: RobotTrajectory, path: Path) -> str | None:
         from services.common.render import RenderUnavailable, render_trajectory_gif
