@@ -171,7 +171,6 @@ class G1TrackingEnv(VecEnv):
         self.scene = build_scene_model(task.objects(), self.env_cfg.physics_dt)
         base = self.scene.model
         self.models = [copy.copy(base) for _ in range(self.num_envs)]
-        self._base_friction = base.geom_friction[:, 0].copy()
         self._base_mass = base.body_mass.copy()
         self._base_ipos = base.body_ipos.copy()
         self._mass_bodies = [
