@@ -18,7 +18,6 @@ with weights, obstacles are padded to ``MAX_OBSTACLES``.
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 
@@ -32,7 +31,7 @@ from protos.motion import FOOT_CONTACT_HEIGHT_M, FOOT_CONTACT_SPEED_MPS, MAX_FRA
 from protos.rotations import mat_to_quat_np, quat_to_mat_np
 from protos.tasks import TaskInstance
 from protos.trajectory import RobotTrajectory
-from services.common.kinematics import costs
+from services.common.kinematics import costs, optim
 from services.common.kinematics.robot import KinematicTree, g1_tree
 from services.common.kinematics.solver import so3_exp
 
@@ -218,20 +217,12 @@ def _optimize(a: dict, w: dict, margin: jax.Array, tree: KinematicTree, static: 
     The whole program holds one FK graph (inside the scan), so it compiles in about the time the
     FK's gradient takes; the reference (keypoints, contacts) comes in as data.
     """
-    g = emb.g1()
-    dtype = a["q0"].dtype
-    lower = jnp.asarray(g.pos_lower, dtype)
-    upper = jnp.asarray(g.pos_upper, dtype)
-    lock_np = np.ones(emb.NUM_JOINTS)
-    if static.lock_waist:
-        for name in emb.LOCKED_WAIST_JOINTS:
-            lock_np[emb.JOINT_NAMES.index(name)] = 0.0
-    lock = jnp.asarray(lock_np, dtype)
+    lower, upper, lock = optim.joint_box(static.lock_waist, a["q0"].dtype)
     frames = jnp.maximum(jnp.sum(a["mask"]), 1.0)
     per_clip = jnp.maximum(jnp.sum(a["mask"], axis=1), 1.0)
 
     def project(v: dict) -> dict:
-        return {**v, "q": jnp.clip(v["q"], lower, upper) * lock}
+        return {**v, "q": optim.project_joints(v["q"], lower, upper, lock)}
 
     def loss_fn(v: dict) -> tuple[jax.Array, dict[str, jax.Array]]:
         terms = _terms(v, a, w, tree, margin)
@@ -239,24 +230,10 @@ def _optimize(a: dict, w: dict, margin: jax.Array, tree: KinematicTree, static: 
         return sum(jnp.sum(r * r) for r in terms.values()) / frames, per  # type: ignore[return-value]
 
     lrs = {"q": static.lr_q, "root_pos": static.lr_root_pos, "root_rotvec": static.lr_root_rot}
-    b1, b2, eps, n = 0.9, 0.999, 1e-8, static.iterations
-
-    def step(carry: tuple, i: jax.Array) -> tuple[tuple, tuple]:
-        v, m, s = carry
-        (loss, per), grad = jax.value_and_grad(loss_fn, has_aux=True)(v)
-        m = jax.tree.map(lambda x, y: b1 * x + (1 - b1) * y, m, grad)
-        s = jax.tree.map(lambda x, y: b2 * x + (1 - b2) * y * y, s, grad)
-        frac = static.final_lr_fraction + (1 - static.final_lr_fraction) * 0.5 * (
-            1 + jnp.cos(math.pi * i / n)
-        )
-        corr = jnp.sqrt(1 - b2 ** (i + 1.0)) / (1 - b1 ** (i + 1.0))
-        live = (i < n).astype(dtype)  # the last step measures the result and does not move
-        v = {k: v[k] - live * frac * lrs[k] * corr * m[k] / (jnp.sqrt(s[k]) + eps) for k in v}
-        return (project(v), m, s), (loss, per)
-
-    v0 = project({"q": a["q0"], "root_pos": a["root_pos0"], "root_rotvec": jnp.zeros_like(a["root_pos0"])})
-    zeros = jax.tree.map(jnp.zeros_like, v0)
-    (final, _, _), (losses, per) = jax.lax.scan(step, (v0, zeros, zeros), jnp.arange(n + 1))
+    n = static.iterations
+    v0 = {"q": a["q0"], "root_pos": a["root_pos0"], "root_rotvec": jnp.zeros_like(a["root_pos0"])}
+    schedule = optim.AdamSchedule(n, static.final_lr_fraction, measure_final=True)
+    final, losses, per = optim.projected_adam(loss_fn, v0, lrs, project, schedule)
     root_rot = a["root_rot0"] @ so3_exp(final["root_rotvec"])
     before = {k: x[0] for k, x in per.items()}
     after = {k: x[n] for k, x in per.items()}

@@ -8,7 +8,7 @@ Variables per clip: ``q`` (L, 29) joint angles, ``root_pos`` (L, 3), ``root_rotv
 rotation vector applied on top of the warm-start root orientation ``root_rot0`` — and
 ``log_scale`` (1,). Joint position limits are hard: every step is projected onto the limit box,
 so outputs have zero violations. The 27-DoF mode holds waist roll and pitch at zero.
-The loop is projected Adam with a cosine-decayed step, written out in ``_solve``. Optionally
+The loop is the shared projected Adam with a cosine-decayed step (``kinematics.optim``). Optionally
 (``SolverOptions.warmup_steps``) it starts from a per-frame Gauss-Newton solve of the per-frame
 costs (absolute keypoints, posture, floor, contact height) with hard limits by an active set, so
 that Adam only has to add what couples frames (foot slip, smoothness, speed limits).
@@ -18,7 +18,6 @@ Keypoints and sole points come from ``point_fk`` (analytic gradient and Jacobian
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import dataclass, field, replace
 
 import jax
@@ -27,7 +26,7 @@ import jax.scipy.linalg
 import numpy as np
 
 from protos import embodiment
-from services.common.kinematics import costs
+from services.common.kinematics import costs, optim
 from services.common.kinematics.point_fk import point_jacobian, point_positions
 from services.common.kinematics.robot import KinematicTree, g1_tree
 
@@ -268,8 +267,7 @@ def _loss_terms(
 
 
 def _project(v: TrackingVars, lower: jax.Array, upper: jax.Array, lock: jax.Array) -> TrackingVars:
-    q = jnp.clip(v.q, lower, upper) * lock
-    return replace(v, q=q)
+    return replace(v, q=optim.project_joints(v.q, lower, upper, lock))
 
 
 def _warm_start(
@@ -366,20 +364,13 @@ def _solve(
     options: SolverOptions,
 ) -> tuple[TrackingVars, jax.Array]:
     _TRACES["solve"] += 1  # runs only while tracing
-    g = embodiment.g1()
-    lower = jnp.asarray(g.pos_lower, dtype=init.q.dtype)
-    upper = jnp.asarray(g.pos_upper, dtype=init.q.dtype)
-    lock_np = np.ones(embodiment.NUM_JOINTS)
-    if options.lock_waist:
-        for name in embodiment.LOCKED_WAIST_JOINTS:
-            lock_np[embodiment.JOINT_NAMES.index(name)] = 0.0
-    lock = jnp.asarray(lock_np, dtype=init.q.dtype)
-    vel_limit = jnp.asarray(g.vel_limit, dtype=init.q.dtype)
+    lower, upper, lock = optim.joint_box(options.lock_waist, init.q.dtype)
+    vel_limit = jnp.asarray(embodiment.g1().vel_limit, dtype=init.q.dtype)
     frames = jnp.maximum(jnp.sum(problem.mask), 1.0)
 
-    def loss_fn(v: TrackingVars) -> jax.Array:
+    def loss_fn(v: TrackingVars) -> tuple[jax.Array, None]:
         terms = _loss_terms(v, problem, weights, tree, vel_limit, options)
-        return sum(jnp.sum(r * r) for r in terms.values()) / frames  # type: ignore[return-value]
+        return sum(jnp.sum(r * r) for r in terms.values()) / frames, None  # type: ignore[return-value]
 
     lrs = TrackingVars(
         q=jnp.asarray(options.lr_q),
@@ -387,27 +378,15 @@ def _solve(
         root_rotvec=jnp.asarray(options.lr_root_rot),
         log_scale=jnp.asarray(options.lr_scale if options.optimise_scale else 0.0),
     )
-    b1, b2, eps = 0.9, 0.999, 1e-8
-    n = options.iterations
 
-    def step(carry: tuple, i: jax.Array) -> tuple[tuple, jax.Array]:
-        v, m, s = carry
-        loss, grad = jax.value_and_grad(loss_fn)(v)
-        m = jax.tree.map(lambda a, b: b1 * a + (1 - b1) * b, m, grad)
-        s = jax.tree.map(lambda a, b: b2 * a + (1 - b2) * b * b, s, grad)
-        t = i + 1.0
-        frac = options.final_lr_fraction + (1 - options.final_lr_fraction) * 0.5 * (
-            1 + jnp.cos(math.pi * i / n)
-        )
-        corr = jnp.sqrt(1 - b2**t) / (1 - b1**t)
-        v = jax.tree.map(lambda x, mm, ss, lr: x - frac * lr * corr * mm / (jnp.sqrt(ss) + eps), v, m, s, lrs)
-        return (_project(v, lower, upper, lock), m, s), loss
+    def project(v: TrackingVars) -> TrackingVars:
+        return _project(v, lower, upper, lock)
 
-    start = _project(init, lower, upper, lock)
+    start = project(init)
     if options.warmup_steps > 0:
         start = _warm_start(start, problem, weights, tree, options, lower, upper, lock)
-    zeros = jax.tree.map(jnp.zeros_like, init)
-    (final, _, _), losses = jax.lax.scan(step, (start, zeros, zeros), jnp.arange(n))
+    schedule = optim.AdamSchedule(options.iterations, options.final_lr_fraction)
+    final, losses, _ = optim.projected_adam(loss_fn, start, lrs, project, schedule)
     return final, losses
 
 
