@@ -29,7 +29,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-import jax.numpy as jnp
 import numpy as np
 
 from protos import embodiment as emb
@@ -40,7 +39,7 @@ from protos.motion import (
     MAX_FRAMES,
     heading_angle_np,
 )
-from protos.rotations import mat_to_quat_np, rot_z_np
+from protos.rotations import mat_to_quat_np
 from protos.trajectory import RobotTrajectory
 from services.common.kinematics import solver
 from services.common.kinematics.keypoints import frame_poses
@@ -246,26 +245,20 @@ def features_to_trajectories(
             if i < len(rows):
                 mask[i, :N] = 1.0
         yaw = heading_angle_np(target)
-        problem = solver.TrackingProblem(
-            target=jnp.asarray(target),
-            keypoint_weight=jnp.asarray(weight),
-            mask=jnp.asarray(mask),
-            contact=jnp.asarray(contact),
-            log_scale0=jnp.zeros(S, jnp.float32),
-            scale_index=jnp.arange(S),
-            root_rot0=jnp.asarray(rot_z_np(yaw), jnp.float32),
-            q_nominal=jnp.asarray(qn, jnp.float32),
-            fps=jnp.asarray(FEATURE_FPS, jnp.float32),
-            frames=_FRAMES,
-            pairs=_PAIRS,
+        problem, out = solver.solve_tracking(
+            target,
+            weight,
+            mask,
+            contact,
+            yaw,
+            target[:, :, 0],
+            qn,
+            FEATURE_FPS,
+            _FRAMES,
+            _PAIRS,
+            cfg.weights,
+            cfg.options,
         )
-        init = solver.TrackingVars(
-            q=jnp.tile(jnp.asarray(qn, jnp.float32), (S, L, 1)),
-            root_pos=jnp.asarray(target[:, :, 0]),
-            root_rotvec=jnp.zeros((S, L, 3), jnp.float32),
-            log_scale=jnp.zeros(S, jnp.float32),
-        )
-        out, _ = solver.solve(problem, init, cfg.weights, cfg.options)
         rot = solver.root_rotation(problem, out)
         q = np.clip(np.asarray(out.q, np.float64), g.pos_lower, g.pos_upper)
         pos = np.asarray(out.root_pos, np.float64)

@@ -10,12 +10,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import jax.numpy as jnp
 import numpy as np
 
 from protos import embodiment as emb
 from protos.human import REQUIRED_HUMAN_JOINTS
-from protos.rotations import rot_z_np
 from services.common.kinematics import solver
 
 __all__ = [
@@ -145,32 +143,28 @@ def solve_retarget(
         The solution; ``scale`` per row.
     """
     target = np.asarray(target, np.float32)
-    B, L = target.shape[:2]
+    B = target.shape[0]
     left = (target[:, :, 1] - target[:, :, 2]) + (target[:, :, 7] - target[:, :, 8])
     yaw = np.arctan2(-left[..., 0], left[..., 1])
     log_s0 = np.asarray(log_scale0, np.float32)
     index = np.asarray(scale_index, np.int32)
     s0 = np.exp(log_s0[index])[:, None, None]
-    problem = solver.TrackingProblem(
-        target=jnp.asarray(target),
-        keypoint_weight=jnp.ones((B, target.shape[2]), jnp.float32),
-        mask=jnp.asarray(mask, jnp.float32),
-        contact=jnp.asarray(contact, jnp.float32),
-        log_scale0=jnp.asarray(log_s0),
-        scale_index=jnp.asarray(index),
-        root_rot0=jnp.asarray(rot_z_np(yaw), jnp.float32),
-        q_nominal=jnp.asarray(q_nominal, jnp.float32),
-        fps=jnp.asarray(fps, jnp.float32),
-        frames=RETARGET_FRAMES,
-        pairs=RETARGET_PAIRS,
+    problem, out = solver.solve_tracking(
+        target,
+        np.ones((B, target.shape[2]), np.float32),
+        mask,
+        contact,
+        yaw,
+        target[:, :, 0] * s0,
+        q_nominal,
+        fps,
+        RETARGET_FRAMES,
+        RETARGET_PAIRS,
+        weights or default_weights(),
+        options or default_solver_options(),
+        log_scale0=log_s0,
+        scale_index=index,
     )
-    init = solver.TrackingVars(
-        q=jnp.tile(jnp.asarray(q_nominal, jnp.float32), (B, L, 1)),
-        root_pos=jnp.asarray(target[:, :, 0] * s0, jnp.float32),
-        root_rotvec=jnp.zeros((B, L, 3), jnp.float32),
-        log_scale=jnp.asarray(log_s0),
-    )
-    out, _ = solver.solve(problem, init, weights or default_weights(), options or default_solver_options())
     rot = solver.root_rotation(problem, out)
     scale = np.exp(np.asarray(out.log_scale))[index]
     return RetargetSolution(np.asarray(out.q, np.float64), np.asarray(out.root_pos, np.float64), rot, scale)

@@ -26,6 +26,7 @@ import jax.scipy.linalg
 import numpy as np
 
 from protos import embodiment
+from protos.rotations import rot_z_np
 from services.common.kinematics import costs, optim
 from services.common.kinematics.point_fk import point_jacobian, point_positions
 from services.common.kinematics.robot import KinematicTree, g1_tree
@@ -37,6 +38,7 @@ __all__ = [
     "TrackingWeights",
     "so3_exp",
     "solve",
+    "solve_tracking",
     "trace_count",
 ]
 
@@ -413,6 +415,72 @@ def solve(
         problem, init, weights or TrackingWeights(), tree or g1_tree(), options or SolverOptions()
     )
     return out, np.asarray(losses)
+
+
+def solve_tracking(
+    target: np.ndarray,
+    keypoint_weight: np.ndarray,
+    mask: np.ndarray,
+    contact: np.ndarray,
+    heading: np.ndarray,
+    root_pos0: np.ndarray,
+    q_nominal: np.ndarray,
+    fps: float,
+    frames: tuple[str, ...],
+    pairs: tuple[tuple[int, int], ...],
+    weights: TrackingWeights,
+    options: SolverOptions,
+    log_scale0: np.ndarray | None = None,
+    scale_index: np.ndarray | None = None,
+) -> tuple[TrackingProblem, TrackingVars]:
+    """Build the tracking problem from arrays, warm-start it and :func:`solve` it.
+
+    The one place the problem is assembled (retargeting and F_post both call it). Warm start: the
+    root at ``root_pos0``, turned by ``heading`` about z, the joints at ``q_nominal``.
+
+    Args:
+        target: (B, L, K, 3) targets, m.
+        keypoint_weight: (B, K) or (B, L, K) weights.
+        mask: (B, L) 1 for real frames.
+        contact: (B, L, 2) foot contacts.
+        heading: (B, L) warm-start yaw, rad.
+        root_pos0: (B, L, 3) warm-start root positions, m.
+        q_nominal: (29,) nominal (and warm-start) pose, rad.
+        fps: Frame rate, Hz.
+        frames: (K,) tracking frames.
+        pairs: Keypoint index pairs of the relative costs.
+        weights: Cost weights.
+        options: Solver settings.
+        log_scale0: (S,) initial log scales (default: one fixed 0 per row).
+        scale_index: (B,) which scale each row uses (default: its own).
+
+    Returns:
+        ``(problem, solution)``; :func:`root_rotation` gives the root orientations.
+    """
+    B, L = np.shape(mask)
+    log_s0 = np.zeros(B, np.float32) if log_scale0 is None else np.asarray(log_scale0, np.float32)
+    index = np.arange(B, dtype=np.int32) if scale_index is None else np.asarray(scale_index, np.int32)
+    problem = TrackingProblem(
+        target=jnp.asarray(target, jnp.float32),
+        keypoint_weight=jnp.asarray(keypoint_weight, jnp.float32),
+        mask=jnp.asarray(mask, jnp.float32),
+        contact=jnp.asarray(contact, jnp.float32),
+        log_scale0=jnp.asarray(log_s0),
+        scale_index=jnp.asarray(index),
+        root_rot0=jnp.asarray(rot_z_np(heading), jnp.float32),
+        q_nominal=jnp.asarray(q_nominal, jnp.float32),
+        fps=jnp.asarray(fps, jnp.float32),
+        frames=frames,
+        pairs=pairs,
+    )
+    init = TrackingVars(
+        q=jnp.tile(jnp.asarray(q_nominal, jnp.float32), (B, L, 1)),
+        root_pos=jnp.asarray(root_pos0, jnp.float32),
+        root_rotvec=jnp.zeros((B, L, 3), jnp.float32),
+        log_scale=jnp.asarray(log_s0),
+    )
+    out, _ = solve(problem, init, weights, options)
+    return problem, out
 
 
 def loss_terms(
