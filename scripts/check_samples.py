@@ -25,8 +25,9 @@ import numpy as np
 from protos import embodiment as emb
 from protos.metrics import joint_limit_violations
 from protos.trajectory import RobotTrajectory
+from services.common.kinematics.keypoints import frame_poses
 from services.prior.cli import parse_constraint
-from services.prior.tasks.geometry import FOOT_FRAMES, frame_poses_np, sole_points
+from services.prior.tasks.geometry import FOOT_FRAMES, sole_points
 
 
 def check(
@@ -37,13 +38,13 @@ def check(
     frames = dict(emb.FEATURE_KEYPOINTS)
     errors = []
     for kp, fr, xyz in constraints:
-        pos, _ = frame_poses_np((frames[kp],), t.root_pos, t.root_quat, t.joint_pos)
+        pos, _ = frame_poses((frames[kp],), t.root_pos, t.root_quat, t.joint_pos, engine="mujoco")
         d = np.linalg.norm(pos[list(fr), 0] - np.array(xyz), axis=-1)
         errors.append(
             {"keypoint": kp, "frame": frames[kp], "mean_m": float(d.mean()), "max_m": float(d.max())}
         )
     low = sole_points(t.root_pos, t.root_quat, t.joint_pos).reshape(t.num_frames, 4, 3)[..., 2].min(1)
-    ankles, _ = frame_poses_np(FOOT_FRAMES, t.root_pos, t.root_quat, t.joint_pos)
+    ankles, _ = frame_poses(FOOT_FRAMES, t.root_pos, t.root_quat, t.joint_pos, engine="mujoco")
     g = emb.g1()
     return {
         "file": path.name,

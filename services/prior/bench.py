@@ -25,10 +25,10 @@ import torch
 from protos import embodiment as emb
 from protos.metrics import foot_skating_ratio
 from protos.motion import FEATURE_FPS
+from services.common.kinematics.keypoints import frame_poses
 from services.prior.guidance import PRESETS, Constraint, GuidancePreset, dense_hints
 from services.prior.pipeline import PriorPipeline, load_pipeline
 from services.prior.postprocess import features_to_trajectories
-from services.prior.tasks.geometry import frame_poses_np
 
 __all__ = ["bench_prior", "robot_control_error", "run_presets"]
 
@@ -93,7 +93,7 @@ def robot_control_error(
     trajs, _ = features_to_trajectories(features, keypoints, texts, hint=hint, hint_mask=mask)
     out = np.zeros(len(trajs))
     for b, t in enumerate(trajs):
-        pos, _ = frame_poses_np(_FRAMES, t.root_pos, t.root_quat, t.joint_pos)
+        pos, _ = frame_poses(_FRAMES, t.root_pos, t.root_quat, t.joint_pos, engine="mujoco")
         d = np.linalg.norm(pos - hint[b], axis=-1)[mask[b]]
         out[b] = float(d.mean()) if d.size else 0.0
     return out

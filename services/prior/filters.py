@@ -5,7 +5,7 @@ a :class:`FilterVerdict` with the measured value, the threshold and a reason, so
 clip says why. ``FILTERS`` is the registry by name — an HTTP request asks for
 ``{"name": "obstacle_clearance", "params": {"min_clearance_m": 0.05}}`` (``protos.tasks.FilterSpec``)
 — and each task template lists its defaults. Forward kinematics is MuJoCo's on the G1 model
-(``tasks.geometry.frame_poses_np``), so filters never compile anything.
+(``kinematics.keypoints.frame_poses``, engine ``"mujoco"``), so filters never compile anything.
 
 A filter that needs a task instance fails when the context has none; one whose targets or obstacles
 the instance lacks passes with ``value = None`` (nothing to check).
@@ -33,8 +33,9 @@ from protos.metrics import (
 from protos.rotations import quat_to_mat_np, rotation_angle_np
 from protos.tasks import FilterSpec, TaskInstance
 from protos.trajectory import RobotTrajectory
+from services.common.kinematics.keypoints import frame_poses, has_frame
 from services.prior.dynamics import DynamicsParams, analyse
-from services.prior.tasks.geometry import frame_poses_np, has_frame, sole_points
+from services.prior.tasks.geometry import sole_points
 
 __all__ = [
     "FILTERS",
@@ -80,7 +81,7 @@ class FilterContext:
         missing = tuple(dict.fromkeys(f for f in frames if f not in self._poses))
         if missing:
             t = self.trajectory
-            pos, rot = frame_poses_np(missing, t.root_pos, t.root_quat, t.joint_pos)
+            pos, rot = frame_poses(missing, t.root_pos, t.root_quat, t.joint_pos, engine="mujoco")
             for k, f in enumerate(missing):
                 self._poses[f] = (pos[:, k], rot[:, k])
         return (

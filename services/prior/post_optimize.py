@@ -247,15 +247,16 @@ def _reference(traj: RobotTrajectory) -> dict[str, np.ndarray]:
     sole points move slower than ``FOOT_CONTACT_SPEED_MPS`` (the feature encoder's rule).
     """
     # Imported here: the tasks package imports this module (for PostOptWeights).
-    from services.prior.tasks.geometry import frame_poses_np, sole_points
+    from services.common.kinematics.keypoints import frame_poses
+    from services.prior.tasks.geometry import sole_points
 
     t = traj
-    keypoints, _ = frame_poses_np(_FEATURE_FRAMES, t.root_pos, t.root_quat, t.joint_pos)
+    keypoints, _ = frame_poses(_FEATURE_FRAMES, t.root_pos, t.root_quat, t.joint_pos, engine="mujoco")
     sole = sole_points(t.root_pos, t.root_quat, t.joint_pos)  # (T, 2, 2, 3)
     low = sole[..., 2].min(-1) < FOOT_CONTACT_HEIGHT_M
     speed = np.linalg.norm(np.diff(sole[..., :2], axis=0), axis=-1).max(-1) * t.fps
     slow = np.concatenate([speed, speed[-1:]], axis=0) < FOOT_CONTACT_SPEED_MPS if len(speed) else low
-    ankles, _ = frame_poses_np(_FEET, t.root_pos[:1], t.root_quat[:1], t.joint_pos[:1])
+    ankles, _ = frame_poses(_FEET, t.root_pos[:1], t.root_quat[:1], t.joint_pos[:1], engine="mujoco")
     return {
         "ref_keypoints": keypoints,
         "ref_contact": (low & slow).astype(np.float64),

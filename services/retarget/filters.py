@@ -21,7 +21,8 @@ from protos.api_retarget import FilterOptions, RejectReason
 from protos.human import HumanClip
 from protos.metrics import foot_skating_ratio, joint_limit_violations, joint_velocity_violations
 from protos.trajectory import RobotTrajectory
-from services.retarget.processing import fixed_frame_poses
+from services.common.kinematics.keypoints import frame_poses
+from services.retarget.processing import FK_CHUNK_FRAMES
 from services.retarget.texts import DEFAULT_EXCLUDE_KEYWORDS, exclusion_reason
 
 __all__ = [
@@ -125,7 +126,7 @@ def robot_metrics(traj: RobotTrajectory) -> dict[str, float | int]:
         z = 0, ≥ 0), ``limit_violations`` and ``velocity_violations`` (``protos.metrics``).
     """
     g = emb.g1()
-    pos, rot = fixed_frame_poses(_FEET, traj.root_pos, traj.root_quat, traj.joint_pos)
+    pos, rot = frame_poses(_FEET, traj.root_pos, traj.root_quat, traj.joint_pos, chunk=FK_CHUNK_FRAMES)
     sole = pos[:, :, None, :] + np.einsum("tfij,pj->tfpi", rot, _SOLE)  # (T, 2, 2, 3)
     low = np.argmin(sole[..., 2], axis=-1)[..., None, None]
     lowest = np.take_along_axis(sole, low, axis=2)[:, :, 0]

@@ -19,7 +19,8 @@ from protos import embodiment as emb
 from protos.errors import InvalidInput
 from protos.human import HUMAN_JOINT_NAMES, HumanClip
 from protos.trajectory import RobotTrajectory
-from services.retarget.processing import fixed_frame_poses
+from services.common.kinematics.keypoints import frame_poses
+from services.retarget.processing import FK_CHUNK_FRAMES
 
 __all__ = [
     "AZIMUTH_DEG",
@@ -172,7 +173,7 @@ def render_preview(
         raise InvalidInput("preview", "need fps > 0, size >= 64, max_frames >= 1")
     traj = RobotTrajectory.load(file).resample(fps)
     frames = tuple(f for _, f in emb.FEATURE_KEYPOINTS)
-    robot, _ = fixed_frame_poses(frames, traj.root_pos, traj.root_quat, traj.joint_pos)
+    robot, _ = frame_poses(frames, traj.root_pos, traj.root_quat, traj.joint_pos, chunk=FK_CHUNK_FRAMES)
     names = emb.FEATURE_KEYPOINT_NAMES
     clip = _load_source(traj, source, source_format)
     human = None

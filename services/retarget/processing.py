@@ -12,7 +12,7 @@ A window of N feature rows keeps the N + 1 trajectory frames they were computed 
 
 Fixed shapes: the FK behind the features compiles once per input length (~15 s on a 2-core CPU),
 so windows are encoded padded to ``MAX_FRAMES + 1`` frames — the last frame repeated; rows before
-the padding depend only on real frames — and ``fixed_frame_poses`` evaluates FK in fixed chunks.
+the padding depend only on real frames — and FK runs in fixed chunks of ``FK_CHUNK_FRAMES``.
 """
 
 from __future__ import annotations
@@ -29,7 +29,6 @@ from protos.errors import InvalidInput
 from protos.human import HumanClip, TextSpan
 from protos.motion import FEATURE_FPS, MAX_FRAMES
 from protos.trajectory import RobotTrajectory
-from services.common.kinematics.keypoints import frame_poses
 from services.common.motion_features import encode_trajectory, smpl22_positions, to_start_frame
 
 __all__ = [
@@ -38,7 +37,6 @@ __all__ = [
     "Window",
     "encode_window",
     "feature_rows",
-    "fixed_frame_poses",
     "process_trajectory",
     "retime_texts",
     "slice_trajectory",
@@ -51,7 +49,7 @@ ENCODE_FRAMES = MAX_FRAMES + 1
 """Frames every window is padded to before encoding (one FK compilation for all windows)."""
 
 FK_CHUNK_FRAMES = 256
-"""Frames per FK call in ``fixed_frame_poses`` (one compilation per frame set)."""
+"""Frames per FK call (``frame_poses(..., chunk=FK_CHUNK_FRAMES)``: one compilation per frame set)."""
 
 
 @dataclass(frozen=True)
@@ -89,31 +87,6 @@ class Window:
     def length(self) -> int:
         """Feature rows N."""
         return int(self.features.shape[0])
-
-
-def fixed_frame_poses(
-    frames: tuple[str, ...], root_pos: np.ndarray, root_quat: np.ndarray, joint_pos: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """``kinematics.keypoints.frame_poses`` over (T, ...) inputs in fixed chunks of ``FK_CHUNK_FRAMES``.
-
-    Args:
-        frames: (K,) body or site names.
-        root_pos: (T, 3) pelvis positions, m.
-        root_quat: (T, 4) pelvis orientations, w x y z.
-        joint_pos: (T, 29) joint angles, rad.
-
-    Returns:
-        (T, K, 3) positions and (T, K, 3, 3) rotations.
-    """
-    T = int(np.shape(root_pos)[0])
-    pos_out, rot_out = [], []
-    for a in range(0, T, FK_CHUNK_FRAMES):
-        idx = np.minimum(np.arange(a, a + FK_CHUNK_FRAMES), T - 1)
-        pos, rot = frame_poses(frames, root_pos[idx], root_quat[idx], joint_pos[idx])
-        keep = min(FK_CHUNK_FRAMES, T - a)
-        pos_out.append(pos[:keep])
-        rot_out.append(rot[:keep])
-    return np.concatenate(pos_out), np.concatenate(rot_out)
 
 
 def slice_trajectory(traj: RobotTrajectory, start: int, stop: int, **changes: Any) -> RobotTrajectory:

@@ -21,9 +21,9 @@ from fastapi.testclient import TestClient
 
 from protos.api_prior import GuidanceName
 from protos.tasks import TASK_NAMES
+from services.common.kinematics.keypoints import frame_poses
 from services.prior.app import create_app
 from services.prior.guidance import PRESETS
-from services.prior.tasks.geometry import frame_poses_np
 from tests.prior.server_env import settings_for
 
 TOKEN = "t" * 32
@@ -86,11 +86,12 @@ def test_sample_json_and_npz(client: TestClient) -> None:
     assert err["mean_m"] == pytest.approx(s["constraint_error_m"])
     assert err["decoded_mean_m"] == pytest.approx(s["decoded_constraint_error_m"])
     # the robot's error, by MuJoCo FK of the returned trajectory
-    pos, _ = frame_poses_np(
+    pos, _ = frame_poses(
         ("right_wrist_yaw_link",),
         np.asarray(traj["root_pos"]),
         np.asarray(traj["root_quat"]),
         np.asarray(traj["joint_pos"]),
+        engine="mujoco",
     )
     robot = float(np.linalg.norm(pos[30, 0] - PUNCH["xyz"]))
     assert s["constraint_error_m"] == pytest.approx(robot, abs=1e-6)

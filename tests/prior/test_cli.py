@@ -11,8 +11,8 @@ import pytest
 from protos import embodiment
 from protos.trajectory import RobotTrajectory
 from services.cli import main
+from services.common.kinematics.keypoints import frame_poses
 from services.prior.cli import parse_constraint
-from services.prior.tasks.geometry import frame_poses_np
 
 
 def test_sample_writes_trajectories_meeting_the_constraint(tiny_checkpoint: Path, tmp_path: Path) -> None:
@@ -45,7 +45,9 @@ def test_sample_writes_trajectories_meeting_the_constraint(tiny_checkpoint: Path
         assert traj.num_frames == 60 and traj.fps == 20.0
         assert ((traj.joint_pos >= g.pos_lower - 1e-9) & (traj.joint_pos <= g.pos_upper + 1e-9)).all()
         # the reported error is the robot's: MuJoCo FK of the written file gives the same number
-        pos, _ = frame_poses_np(("right_wrist_yaw_link",), traj.root_pos, traj.root_quat, traj.joint_pos)
+        pos, _ = frame_poses(
+            ("right_wrist_yaw_link",), traj.root_pos, traj.root_quat, traj.joint_pos, engine="mujoco"
+        )
         robot = float(np.linalg.norm(pos[30, 0] - target))
         assert s["constraint_error_m"] == pytest.approx(robot, abs=1e-6)
         assert s["constraint_errors"][0]["frame"] == "right_wrist_yaw_link"

@@ -20,9 +20,9 @@ from protos.tasks import (
     box_sdf_np,
 )
 from protos.trajectory import RobotTrajectory
+from services.common.kinematics.keypoints import frame_poses
 from services.prior.filters import FILTERS, Filter, FilterContext, all_passed, run_filters
 from services.prior.tasks import TASKS
-from services.prior.tasks.geometry import frame_poses_np
 
 T = 40
 FPS = 20.0
@@ -43,7 +43,9 @@ def standing(
 
 
 def wrist_at(traj: RobotTrajectory, frame: int) -> np.ndarray:
-    pos, _ = frame_poses_np(("right_wrist_yaw_link",), traj.root_pos, traj.root_quat, traj.joint_pos)
+    pos, _ = frame_poses(
+        ("right_wrist_yaw_link",), traj.root_pos, traj.root_quat, traj.joint_pos, engine="mujoco"
+    )
     return pos[frame, 0]
 
 
@@ -177,7 +179,9 @@ def test_root_yaw() -> None:
 
 def test_wrist_orientation() -> None:
     traj = standing()
-    _, rot = frame_poses_np(("right_wrist_yaw_link",), traj.root_pos, traj.root_quat, traj.joint_pos)
+    _, rot = frame_poses(
+        ("right_wrist_yaw_link",), traj.root_pos, traj.root_quat, traj.joint_pos, engine="mujoco"
+    )
     own = tuple(mat_to_quat_np(rot[5, 0]))
     turned = tuple(mat_to_quat_np(rot_z_np(1.0) @ rot[5, 0]))
     f = Filter("wrist_orientation")

@@ -9,13 +9,14 @@ import pytest
 from protos import embodiment as emb
 from protos.motion import FEATURE_FPS, decode_keypoints_np
 from services.common.kinematics import solver
+from services.common.kinematics.keypoints import frame_poses
 from services.prior.postprocess import (
     FLAT_ANKLE_HEIGHT_M,
     features_to_trajectories,
     foot_contacts,
     ground_keypoints,
 )
-from services.prior.tasks.geometry import frame_poses_np, sole_points
+from services.prior.tasks.geometry import sole_points
 
 N = 60
 HOVER_M = 0.3
@@ -87,8 +88,12 @@ def test_f_post_grounds_a_hovering_clip_and_meets_a_constraint_on_the_robot(hove
         g = emb.g1()
         assert ((t.joint_pos >= g.pos_lower) & (t.joint_pos <= g.pos_upper)).all()
     free, held = trajs
-    wrist_free, _ = frame_poses_np(("right_wrist_yaw_link",), free.root_pos, free.root_quat, free.joint_pos)
-    wrist, _ = frame_poses_np(("right_wrist_yaw_link",), held.root_pos, held.root_quat, held.joint_pos)
+    wrist_free, _ = frame_poses(
+        ("right_wrist_yaw_link",), free.root_pos, free.root_quat, free.joint_pos, engine="mujoco"
+    )
+    wrist, _ = frame_poses(
+        ("right_wrist_yaw_link",), held.root_pos, held.root_quat, held.joint_pos, engine="mujoco"
+    )
     assert np.linalg.norm(wrist[40, 0] - target) < 0.02
     assert np.linalg.norm(wrist_free[40, 0] - target) > 0.1  # the constraint, not the motion, put it there
     # compile-once: other constraints (or none) on the same shapes reuse the compiled solver
