@@ -9,7 +9,8 @@ reports per row (``real``: the ground-truth windows themselves; ``text_only``; `
   project's robot-space evaluator (``services.prior.eval_model``; the HumanML3D evaluator is
   human-only and not available offline, so the numbers are not comparable to HumanML3D's);
 * Control L2, Traj. err and Loc. err (OmniControl's definitions, 0.5 m);
-* the G1 foot-skating ratio and the fraction of samples passing the filters.
+* the G1 foot-skating ratio, and the fraction of samples passing the filters of the prior's one
+  registry (``services.prior.filters``) on their robot trajectories (F_post, as the server).
 
 Definitions and thresholds: ``docs/prior.md`` ("Evaluation").
 """
@@ -18,8 +19,8 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field, is_dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -32,9 +33,11 @@ from protos import embodiment as emb
 from protos.errors import InvalidInput
 from protos.metrics import foot_skating_ratio
 from protos.motion import FEATURE_FPS, FEATURE_SLICES, MAX_FRAMES, decode_keypoints_np
+from protos.trajectory import RobotTrajectory
 from services.common.artifacts import atomic_write_json
 from services.prior.data import MotionClip
 from services.prior.eval_model import Evaluator, diversity, frechet_distance, matching_score, r_precision
+from services.prior.filters import Filter, FilterContext, FilterVerdict, run_filters
 from services.prior.guidance import PRESETS
 
 __all__ = [
@@ -42,16 +45,14 @@ __all__ = [
     "REPORT_SCHEMA",
     "ROWS",
     "SOLE_BELOW_ANKLE_M",
-    "ConstraintErrorFilter",
     "EvalConfig",
     "EvalSample",
-    "RootHeightFilter",
-    "SampleFilter",
-    "SkatingFilter",
     "control_errors",
     "evaluate",
+    "filter_verdicts",
     "g1_skating_ratio",
     "load_windows",
+    "on_robot",
     "report_markdown",
     "run_eval",
 ]
@@ -129,6 +130,7 @@ class EvalSample:
         text: Its caption ("" for none).
         hint: (N, 22, 3) constraint targets, or None.
         hint_mask: (N, 22) bool, or None.
+        trajectory: Its robot trajectory (``on_robot``), where the filters judge it.
     """
 
     features: np.ndarray
@@ -136,6 +138,7 @@ class EvalSample:
     text: str = ""
     hint: np.ndarray | None = None
     hint_mask: np.ndarray | None = None
+    trajectory: RobotTrajectory | None = None
 
     def constraint_distances(self) -> np.ndarray:
         """(K,) distances (m) of the K constrained entries (empty when unconstrained)."""
@@ -144,56 +147,48 @@ class EvalSample:
         return np.linalg.norm(self.keypoints - self.hint, axis=-1)[self.hint_mask]
 
 
-SampleFilter = Callable[[EvalSample], bool]
-"""A filter keeps a sample when it returns True; its report name is its ``name`` attribute."""
+DEFAULT_FILTERS: tuple[Filter, ...] = (Filter("constraint_error"), Filter("root_height"), Filter("foot_slip"))
+"""Task-free filters of the prior's one registry (``services.prior.filters``, their thresholds live
+there), run on each sample's robot trajectory (F_post, as the server solves it); the prior server
+adds the task filters."""
 
 
-@dataclass(frozen=True)
-class ConstraintErrorFilter:
-    """Every constrained keyframe within ``max_error_m`` (unconstrained samples pass)."""
+def on_robot(samples: Sequence[EvalSample]) -> list[EvalSample]:
+    """Each sample with its robot trajectory: F_post of its features, as ``/v1/samples`` solves them.
 
-    max_error_m: float = 0.15
-    """Paper appendix (Pick): wrist-to-target error below 0.15 m."""
-    name: str = "constraint_error"
+    ``postprocess.features_to_trajectories`` with the sample's constraints as robot targets; the
+    samples of one length are solved together.
+    """
+    from services.prior.postprocess import features_to_trajectories
 
-    def __call__(self, sample: EvalSample) -> bool:
-        """Keep the sample?"""
-        d = sample.constraint_distances()
-        return bool(d.size == 0 or d.max() < self.max_error_m)
-
-
-@dataclass(frozen=True)
-class RootHeightFilter:
-    """The pelvis never drops below ``min_height_m`` (the paper's unsafe-root-height filter)."""
-
-    min_height_m: float = 0.3
-    """G1's pelvis stands at 0.78 m (Menagerie ``home``) and crawls at ≥ 0.38 m in the demo data."""
-    name: str = "root_height"
-
-    def __call__(self, sample: EvalSample) -> bool:
-        """Keep the sample?"""
-        return bool(sample.features[:, _ROOT_Y].min() >= self.min_height_m)
-
-
-@dataclass(frozen=True)
-class SkatingFilter:
-    """G1 foot-skating ratio (``g1_skating_ratio``) at most ``max_ratio``."""
-
-    max_ratio: float = 0.3
-    """The real demo windows reach 0.22 (box lifting with steps); the paper's priors average 0.10–0.14."""
-    name: str = "skating"
-
-    def __call__(self, sample: EvalSample) -> bool:
-        """Keep the sample?"""
-        return g1_skating_ratio(sample.keypoints) <= self.max_ratio
+    out: list[EvalSample] = list(samples)
+    by_length: dict[int, list[int]] = {}
+    for i, sample in enumerate(samples):
+        by_length.setdefault(len(sample.features), []).append(i)
+    for ids in by_length.values():
+        group = [samples[i] for i in ids]
+        constrained = any(g.hint is not None for g in group)
+        n = len(group[0].features)
+        hint = np.stack([g.hint if g.hint is not None else np.zeros((n, 22, 3)) for g in group])
+        mask = np.stack([g.hint_mask if g.hint_mask is not None else np.zeros((n, 22), bool) for g in group])
+        trajs, _ = features_to_trajectories(
+            np.stack([g.features for g in group]),
+            np.stack([g.keypoints for g in group]),
+            [g.text for g in group],
+            hint=hint if constrained else None,
+            hint_mask=mask if constrained else None,
+        )
+        for i, t in zip(ids, trajs, strict=True):
+            out[i] = replace(samples[i], trajectory=t)
+    return out
 
 
-DEFAULT_FILTERS: tuple[SampleFilter, ...] = (ConstraintErrorFilter(), RootHeightFilter(), SkatingFilter())
-"""Simple, task-free filters; the prior server adds the task filters."""
-
-
-def _filter_name(f: SampleFilter) -> str:
-    return str(getattr(f, "name", None) or getattr(f, "__name__", type(f).__name__))
+def filter_verdicts(sample: EvalSample, filters: Sequence[Filter]) -> list[FilterVerdict]:
+    """The registry filters' verdicts on a sample's robot trajectory (``on_robot`` first)."""
+    if sample.trajectory is None:
+        raise ValueError("the sample has no robot trajectory: call on_robot first")
+    ctx = FilterContext(sample.trajectory, hint=sample.hint, hint_mask=sample.hint_mask)
+    return run_filters(filters, ctx)
 
 
 @dataclass(frozen=True)
@@ -313,7 +308,7 @@ def _row(
     evaluator: Evaluator,
     plan: _Plan,
     cfg: EvalConfig,
-    filters: Sequence[SampleFilter],
+    filters: Sequence[Filter],
 ) -> dict[str, Any]:
     """Every metric of one row (the same seeded draws for every row)."""
     x = evaluator.embed_motions([s.features for s in samples])
@@ -332,8 +327,10 @@ def _row(
     errors = control_errors(
         [c[0] for c in ctl], [c[1] for c in ctl], [c[2] for c in ctl], cfg.error_threshold_m
     )
-    passed = np.array([[bool(f(s)) for f in filters] for s in samples], bool).reshape(len(samples), -1)
-    pass_rates = {_filter_name(f): float(passed[:, k].mean()) for k, f in enumerate(filters)}
+    robot = on_robot(samples) if filters else samples
+    passed = np.array([[v.passed for v in filter_verdicts(s, filters)] for s in robot], bool)
+    passed = passed.reshape(len(samples), len(filters))
+    pass_rates = {f.name: float(passed[:, k].mean()) for k, f in enumerate(filters)}
     return {
         "samples": len(samples),
         "samples_with_text": int(has.sum()),
@@ -364,7 +361,7 @@ def evaluate(
     evaluator: Evaluator,
     windows: Sequence[MotionClip],
     config: EvalConfig | None = None,
-    filters: Sequence[SampleFilter] = DEFAULT_FILTERS,
+    filters: Sequence[Filter] = DEFAULT_FILTERS,
     meta: Mapping[str, Any] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -414,7 +411,7 @@ def evaluate(
         "preset": cfg.preset,
         "guidance": PRESETS[cfg.preset].to_dict(),
         "config": asdict(cfg),
-        "filters": [{"name": _filter_name(f), **(asdict(f) if is_dataclass(f) else {})} for f in filters],  # type: ignore[arg-type]
+        "filters": [{"name": f.name, **f.resolved.model_dump()} for f in filters],
         "counts": counts,
         "rows": rows,
         "timings": timings,
@@ -478,7 +475,7 @@ def run_eval(
     windows: Sequence[MotionClip],
     out: Path,
     config: EvalConfig | None = None,
-    filters: Sequence[SampleFilter] = DEFAULT_FILTERS,
+    filters: Sequence[Filter] = DEFAULT_FILTERS,
     meta: Mapping[str, Any] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:

@@ -74,6 +74,10 @@ class FilterContext:
     """The clip, in its start frame."""
     instance: TaskInstance | None = None
     """The task instance it was generated for."""
+    hint: np.ndarray | None = None
+    """(T, 22, 3) constraint targets of the request it was sampled for, start frame, m."""
+    hint_mask: np.ndarray | None = None
+    """(T, 22) bool, which entries of ``hint`` are constraints."""
     _poses: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
 
     def poses(self, frames: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -119,6 +123,13 @@ class TargetErrorParams(_Params):
     @classmethod
     def _keypoints(cls, v: tuple[str, ...] | None) -> tuple[str, ...] | None:
         return _known_keypoints(v)
+
+
+class ConstraintErrorParams(_Params):
+    """Parameters of ``constraint_error``."""
+
+    max_error_m: float = Field(default=0.15, gt=0.0)
+    """The appendix's target bound (0.15 m, Pick), applied to every sampling constraint."""
 
 
 class ClearanceParams(_Params):
@@ -239,6 +250,19 @@ def _target_error(ctx: FilterContext, p: TargetErrorParams) -> FilterVerdict:
     return _verdict(
         name, worst, p.max_error_m, worst < p.max_error_m, f"largest target error ({where}), m", "<"
     )
+
+
+def _constraint_error(ctx: FilterContext, p: ConstraintErrorParams) -> FilterVerdict:
+    name = "constraint_error"
+    if ctx.hint is None or ctx.hint_mask is None or not ctx.hint_mask.any():
+        return FilterVerdict(name, True, None, p.max_error_m, "no constraints to check")
+    pos, _ = ctx.keypoint_poses(emb.FEATURE_KEYPOINT_NAMES)
+    T = min(len(pos), len(ctx.hint))
+    err = np.where(ctx.hint_mask[:T], np.linalg.norm(pos[:T] - ctx.hint[:T], axis=-1), -1.0)
+    f, k = np.unravel_index(int(np.argmax(err)), err.shape)
+    value = float(err[f, k])
+    what = f"largest constraint error on the robot ({emb.FEATURE_KEYPOINT_NAMES[k]} at frame {f}), m"
+    return _verdict(name, value, p.max_error_m, value < p.max_error_m, what, "<")
 
 
 def _obstacle_clearance(ctx: FilterContext, p: ClearanceParams) -> FilterVerdict:
@@ -370,6 +394,9 @@ class FilterDef:
 FILTERS: dict[str, FilterDef] = {
     "target_error": FilterDef(
         TargetErrorParams, _target_error, "keypoint-to-target distance at the task's targets"
+    ),
+    "constraint_error": FilterDef(
+        ConstraintErrorParams, _constraint_error, "robot keypoint-to-constraint distance at every constraint"
     ),
     "obstacle_clearance": FilterDef(
         ClearanceParams, _obstacle_clearance, "SDF distance of frames to the obstacles"

@@ -25,13 +25,14 @@ from services.prior.eval_model import (
     train_evaluator,
 )
 from services.prior.evaluator import (
+    DEFAULT_FILTERS,
     SOLE_BELOW_ANKLE_M,
-    ConstraintErrorFilter,
     EvalConfig,
     EvalSample,
-    RootHeightFilter,
     control_errors,
+    filter_verdicts,
     g1_skating_ratio,
+    on_robot,
     run_eval,
 )
 
@@ -98,15 +99,40 @@ def test_g1_skating_ratio_uses_sole_height_and_actual_length_and_filters_decide(
     lifted = kp.copy()
     lifted[:, feet, 2] += 0.05  # soles at 6 cm: swinging, not skating
     assert g1_skating_ratio(lifted) == 0.0
-    feats = np.zeros((11, 263))
-    feats[:, 3] = 0.75
-    hint, mask = np.zeros((11, 22, 3)), np.zeros((11, 22), bool)
+
+
+def test_filters_judge_the_robot_trajectory_with_the_one_registry() -> None:
+    """The evaluator's filters are the prior registry's, run on the F_post trajectory."""
+    from protos.trajectory import RobotTrajectory
+    from services.common.kinematics.keypoints import feature_keypoint_poses
+    from services.prior.filters import FILTERS
+
+    assert {f.name for f in DEFAULT_FILTERS} <= FILTERS.keys()
+    g = embodiment.g1()
+    n = 12
+    root = np.tile([0.0, 0.0, g.default_root_height], (n, 1))
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+    q = np.tile(g.default_pos, (n, 1))
+    kp, _ = feature_keypoint_poses(root, quat, q)
+    stand = RobotTrajectory(fps=20.0, root_pos=root, root_quat=quat, joint_pos=q)
+    hint, mask = np.zeros((n, 22, 3)), np.zeros((n, 22), bool)
     mask[4, 0] = True
-    assert ConstraintErrorFilter()(EvalSample(feats, kp, "t"))  # unconstrained passes
-    assert not ConstraintErrorFilter()(EvalSample(feats, kp + 0.2, "t", hint, mask))
-    assert RootHeightFilter()(EvalSample(feats, kp))
-    feats[7, 3] = 0.2
-    assert not RootHeightFilter()(EvalSample(feats, kp))
+    hint[4, 0] = kp[4, 0]
+    far = hint.copy()
+    far[4, 0, 0] += 0.3  # the pelvis constraint 0.3 m ahead of where the robot is
+    feats = np.zeros((n, 263))
+    names = [f.name for f in DEFAULT_FILTERS]
+    ok = filter_verdicts(EvalSample(feats, kp, "t", hint, mask, trajectory=stand), DEFAULT_FILTERS)
+    assert all(v.passed for v in ok), ok
+    bad = filter_verdicts(EvalSample(feats, kp, "t", far, mask, trajectory=stand), DEFAULT_FILTERS)
+    assert not bad[names.index("constraint_error")].passed
+    assert bad[names.index("constraint_error")].value == pytest.approx(0.3, abs=1e-6)
+    low = RobotTrajectory(fps=20.0, root_pos=root - [0.0, 0.0, 0.6], root_quat=quat, joint_pos=q)
+    sunk = filter_verdicts(EvalSample(feats, kp, "t", trajectory=low), DEFAULT_FILTERS)
+    assert not sunk[names.index("root_height")].passed
+    with pytest.raises(ValueError, match="on_robot"):
+        filter_verdicts(EvalSample(feats, kp, "t"), DEFAULT_FILTERS)
+    assert on_robot([]) == []
 
 
 @pytest.fixture(scope="module")
@@ -178,11 +204,13 @@ def test_eval_end_to_end_writes_a_report_with_every_key(
     for name, row in on_disk["rows"].items():
         assert metric_keys <= row.keys(), name
         assert row["samples"] == 4 and row["samples_with_text"] == 3 and row["fid"] >= 0.0
-        assert set(row["filters"]) == {"constraint_error", "root_height", "skating", "all"}
+        assert set(row["filters"]) == {"constraint_error", "root_height", "foot_slip", "all"}
         assert set(row["r_precision"]) == {"top1", "top2", "top3"}
     assert on_disk["rows"]["text_only"]["control_l2_m"] is None
     ctl = on_disk["rows"]["controlled"]
     assert ctl["controlled_samples"] == 4 and ctl["control_l2_m"] < 0.1 and ctl["traj_err"] == 0.0
+    assert [f["name"] for f in on_disk["filters"]] == ["constraint_error", "root_height", "foot_slip"]
+    assert on_disk["filters"][1]["min_height_m"] == 0.25  # the registry's threshold, one place
     table = (tmp_path / "r" / "report.md").read_text()
     assert "| controlled | 4 |" in table and "Traj. err" in table
 
