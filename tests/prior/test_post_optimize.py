@@ -125,6 +125,25 @@ def test_screen_runs_pre_filters_post_optimisation_and_filters(
     assert turned.trajectory is yawed
 
 
+def test_screen_uses_the_template_object_it_was_given(
+    clip: RobotTrajectory, samples: dict[str, TaskSample]
+) -> None:
+    """A configured variant is screened with its own filters, not the registered template's."""
+    from dataclasses import replace
+
+    from services.prior.tasks.base import spec
+
+    fitted = samples["bimanual_pick"].template
+    assert fitted is not None and fitted is not TASKS["bimanual_pick"]  # the fixture's 64-frame variant
+    variant = replace(fitted, filters=(spec("root_height", min_height_m=5.0),))
+    sample = variant.sample(0, T)
+    assert sample.template is variant
+    (clip_out,) = screen([clip], [sample])
+    assert [v.name for v in clip_out.verdicts] == ["root_height"] and not clip_out.kept
+    (registered,) = screen([clip], [samples["bimanual_pick"]])
+    assert registered.verdicts[0].name == "target_error"
+
+
 def test_inputs_are_checked(clip: RobotTrajectory, samples: dict[str, TaskSample]) -> None:
     with pytest.raises(InvalidInput, match="instances"):
         post_optimize([clip], [])

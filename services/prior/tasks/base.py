@@ -135,6 +135,10 @@ class TaskSample:
 
     instance: TaskInstance
     """Everything sampled (JSON-serialisable; the trainer reads the same object)."""
+    template: TaskTemplate | None = field(default=None, compare=False, repr=False)
+    """The template that drew it (a configured variant, not necessarily the registered one):
+    screening reads its pre-filters, post-optimisation weights and filters. None: the registered
+    template of ``instance.task``."""
 
     @property
     def task(self) -> str:
@@ -224,7 +228,7 @@ class TaskTemplate(ABC):
         instance = self._sample(gen, T)
         if self.feet is not None:
             instance = instance.model_copy(update={"targets": (*instance.targets, *self.feet.targets(T))})
-        return TaskSample(instance)
+        return TaskSample(instance, self)
 
 
 def spec(name: str, **params: object) -> FilterSpec:

@@ -17,7 +17,7 @@ from protos.trajectory import RobotTrajectory
 from services.prior.filters import FilterContext, FilterVerdict, all_passed, run_filters
 from services.prior.post_optimize import PostOptConfig, PostOptResult, post_optimize
 from services.prior.tasks import get_task
-from services.prior.tasks.base import TaskSample
+from services.prior.tasks.base import TaskSample, TaskTemplate
 
 __all__ = ["ScreenedClip", "screen"]
 
@@ -64,21 +64,26 @@ def screen(
         raise InvalidInput(
             "samples", f"expected {len(trajectories)} (one per trajectory), got {len(samples)}"
         )
+
+    def template(s: TaskSample) -> TaskTemplate:
+        return s.template if s.template is not None else get_task(s.task)
+
     pre = [
-        tuple(run_filters(get_task(s.task).pre_filters, FilterContext(t, s.instance)))
+        tuple(run_filters(template(s).pre_filters, FilterContext(t, s.instance)))
         for t, s in zip(trajectories, samples, strict=True)
     ]
     post: dict[int, PostOptResult] = {}
-    for name in dict.fromkeys(s.task for s in samples):
-        rows = [i for i, s in enumerate(samples) if s.task == name and all_passed(pre[i])]
-        if not rows:
-            continue
-        template = get_task(name)
+    groups: dict[int, list[int]] = {}  # one post-optimisation per template object
+    for i, s in enumerate(samples):
+        if all_passed(pre[i]):
+            groups.setdefault(id(template(s)), []).append(i)
+    for rows in groups.values():
+        chosen = template(samples[rows[0]])
         results = post_optimize(
             [trajectories[i] for i in rows],
             [samples[i].instance for i in rows],
-            template.post_weights,
-            template.sdf_frames,
+            chosen.post_weights,
+            chosen.sdf_frames,
             config,
         )
         post.update(zip(rows, results, strict=True))
@@ -87,7 +92,7 @@ def screen(
         if i not in post:
             out.append(ScreenedClip(traj, s, pre[i], (), None))
             continue
-        specs = get_task(s.task).filters if filters is None else filters
+        specs = template(s).filters if filters is None else filters
         verdicts = tuple(run_filters(specs, FilterContext(post[i].trajectory, s.instance)))
         out.append(ScreenedClip(post[i].trajectory, s, pre[i], verdicts, post[i]))
     return out
