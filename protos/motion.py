@@ -25,11 +25,14 @@ A clip of T frames gives T − 1 feature rows (row t needs frame t + 1), as in H
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from protos import embodiment as emb
+
+if TYPE_CHECKING:  # pragma: no cover
+    import torch
 
 __all__ = [
     "FEATURE_DIM",
@@ -239,6 +242,8 @@ def decode_keypoints_np(features: np.ndarray, frame: str = "start") -> np.ndarra
 
 def decode_keypoints_torch(features: torch.Tensor, frame: str = "start") -> torch.Tensor:
     """Differentiable, batched twin of ``decode_keypoints_np``: (..., N, 263) -> (..., N, 22, 3)."""
+    import torch  # a contract module loads no training stack at import time (issue 17)
+
     x = features
     rot_vel = x[..., 0]
     ang = torch.cat([torch.zeros_like(rot_vel[..., :1]), rot_vel[..., :-1]], dim=-1)
