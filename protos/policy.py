@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -44,7 +43,7 @@ from protos.reference_motion import REFERENCE_OFFSETS_S, REFERENCE_ROOT_DIM
 from protos.task_command import TaskCommandSpec
 
 if TYPE_CHECKING:  # pragma: no cover
-    import torch
+    pass
 
 __all__ = [
     "AUTONOMOUS_OBSERVATION",
@@ -53,6 +52,7 @@ __all__ = [
     "HAND_COMMAND_NAMES",
     "METADATA_FILES",
     "OBSERVATION_TERMS",
+    "POLICY_FILES",
     "REFERENCE_FILE",
     "REFERENCE_TERMS",
     "SCHEMA",
@@ -63,10 +63,8 @@ __all__ = [
     "PolicyLoadRequest",
     "PolicyMetadata",
     "PolicyUpload",
-    "build_rsl_rl_actor",
     "check_against_robot",
     "default_metadata",
-    "export_rsl_rl_actor",
     "metadata_path_for",
 ]
 
@@ -82,7 +80,8 @@ ActionOffset = Literal["default_pose", "reference"]
 """What joint actions are offsets from (:attr:`PolicyMetadata.action_offset`)."""
 METADATA_FILES: dict[PolicyFormat, str] = {"torchscript": "policy.pt.json", "onnx": "policy.onnx.json"}
 """Metadata file names inside a policy artifact directory, in the order the gateway prefers them."""
-_POLICY_FILES: dict[PolicyFormat, str] = {"torchscript": "policy.pt", "onnx": "policy.onnx"}
+POLICY_FILES: dict[PolicyFormat, str] = {"torchscript": "policy.pt", "onnx": "policy.onnx"}
+"""Policy file name by format."""
 
 OBSERVATION_TERMS: dict[str, int] = {
     "base_ang_vel": 3,
@@ -309,7 +308,7 @@ def default_metadata(
     return PolicyMetadata(
         task=task,
         format=fmt,
-        policy_file=_POLICY_FILES[fmt],
+        policy_file=POLICY_FILES[fmt],
         joint_names=list(JOINT_NAMES),
         action_joint_names=action_joints,
         default_joint_pos=robot.lock_waist(robot.default_pos).tolist(),
@@ -380,74 +379,6 @@ def check_against_robot(
     if problems:
         message = "; ".join(f"{f}: {r}" for f, r in problems)
         raise InvalidInput(f"metadata.{problems[0][0]}", f"policy does not match the robot: {message}")
-
-
-def build_rsl_rl_actor(
-    meta: PolicyMetadata, hidden_dims: Sequence[int] = (256, 128, 128), seed: int = 0
-) -> torch.nn.Module:
-    """A freshly initialised rsl-rl actor (``rsl_rl.models.MLPModel``, Gaussian head) for ``meta``.
-
-    rsl-rl ≥ 5 replaced ``ActorCritic`` with one ``MLPModel`` per role; this is the actor role.
-    """
-    import torch
-    from rsl_rl.models import MLPModel
-    from tensordict import TensorDict
-
-    torch.manual_seed(seed)
-    obs = TensorDict({"policy": torch.zeros(1, meta.obs_dim)}, batch_size=[1])
-    return MLPModel(
-        obs,
-        {"actor": ["policy"]},
-        "actor",
-        meta.action_dim,
-        hidden_dims=tuple(hidden_dims),
-        activation="elu",
-        obs_normalization=True,
-        distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0},
-    )
-
-
-def export_rsl_rl_actor(
-    actor: torch.nn.Module,
-    meta: PolicyMetadata,
-    out_dir: str | Path,
-    formats: Sequence[PolicyFormat] = ("torchscript", "onnx"),
-) -> dict[PolicyFormat, Path]:
-    """Export an rsl-rl ``MLPModel`` actor as rsl-rl's runner does, with one metadata file per format.
-
-    Args:
-        actor: The actor (``as_jit()`` / ``as_onnx()`` give the export wrappers).
-        meta: Its metadata; ``format`` and ``policy_file`` are set per exported file.
-        out_dir: Directory to write ``policy.pt`` / ``policy.onnx`` and their ``.json``.
-        formats: Which formats to write.
-
-    Returns:
-        Metadata path by format.
-    """
-    import torch
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    written: dict[PolicyFormat, Path] = {}
-    for fmt in formats:
-        path = out / _POLICY_FILES[fmt]
-        if fmt == "torchscript":
-            torch.jit.script(actor.as_jit().to("cpu")).save(str(path))  # type: ignore[operator]
-        else:
-            model = actor.as_onnx(verbose=False).to("cpu").eval()  # type: ignore[operator]
-            torch.onnx.export(
-                model,
-                model.get_dummy_inputs(),
-                str(path),
-                export_params=True,
-                opset_version=18,
-                external_data=False,  # one self-contained file (weights inline)
-                input_names=model.input_names,
-                output_names=model.output_names,
-            )
-        file_meta = meta.model_copy(update={"format": fmt, "policy_file": path.name})
-        written[fmt] = file_meta.save(metadata_path_for(path))
-    return written
 
 
 class PolicyUpload(BaseModel):

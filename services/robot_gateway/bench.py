@@ -30,7 +30,8 @@ import zenoh
 
 from protos.embodiment import g1
 from protos.errors import InvalidInput
-from protos.policy import build_rsl_rl_actor, default_metadata, export_rsl_rl_actor
+from protos.policy import default_metadata
+from services.common.policy_export import build_rsl_rl_actor, export_rsl_rl_actor
 from services.robot_gateway.config import GatewaySettings
 from services.robot_gateway.gateway import GatewayConflict
 from services.robot_gateway.scheduler import DeadlineScheduler, percentile_ms

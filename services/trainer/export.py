@@ -18,10 +18,11 @@ import numpy as np
 import torch
 
 from protos.embodiment import g1
-from protos.policy import REFERENCE_FILE, PolicyFormat, PolicyMetadata, default_metadata, export_rsl_rl_actor
+from protos.policy import REFERENCE_FILE, PolicyFormat, PolicyMetadata, default_metadata
 from protos.reference_motion import ReferenceMotion
 from protos.task_command import TaskCommandSpec
 from protos.trajectory import RobotTrajectory
+from services.common.policy_export import export_rsl_rl_actor
 from services.trainer.env import EnvConfig, policy_observation_terms
 from services.trainer.references import ReferenceBank
 from services.trainer.tasks.base import TaskConfig

@@ -15,12 +15,11 @@ from protos.policy import (
     ObsTerm,
     PolicyLoadRequest,
     PolicyMetadata,
-    build_rsl_rl_actor,
     check_against_robot,
     default_metadata,
-    export_rsl_rl_actor,
     metadata_path_for,
 )
+from services.common.policy_export import build_rsl_rl_actor, export_rsl_rl_actor
 
 
 @pytest.fixture

@@ -12,7 +12,8 @@ import pytest
 import zenoh
 
 from protos.embodiment import g1
-from protos.policy import PolicyFormat, build_rsl_rl_actor, default_metadata, export_rsl_rl_actor
+from protos.policy import PolicyFormat, default_metadata
+from services.common.policy_export import build_rsl_rl_actor, export_rsl_rl_actor
 from services.robot_gateway.zenoh_io import open_session, zenoh_config
 
 _ids = itertools.count()

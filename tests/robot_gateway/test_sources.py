@@ -67,10 +67,9 @@ def test_reference_tracking_policy_needs_and_plays_its_reference(tmp_path: Path)
         OBSERVATION_TERMS,
         REFERENCE_FILE,
         ObsTerm,
-        build_rsl_rl_actor,
         default_metadata,
-        export_rsl_rl_actor,
     )
+    from services.common.policy_export import build_rsl_rl_actor, export_rsl_rl_actor
 
     terms = [*DEFAULT_OBSERVATION] + [
         ObsTerm(name=n, size=OBSERVATION_TERMS[n]) for n in ("ref_joint_pos", "ref_root", "ref_hand_state")
@@ -105,10 +104,9 @@ def test_a_residual_policy_offsets_the_reference_next_frame(tmp_path: Path) -> N
         REFERENCE_FILE,
         ObsTerm,
         PolicyMetadata,
-        build_rsl_rl_actor,
         default_metadata,
-        export_rsl_rl_actor,
     )
+    from services.common.policy_export import build_rsl_rl_actor, export_rsl_rl_actor
 
     robot = g1()
     plain = default_metadata(robot, task="punch")
@@ -141,15 +139,9 @@ def test_a_residual_policy_offsets_the_reference_next_frame(tmp_path: Path) -> N
 
 
 def test_an_autonomous_policy_loads_without_a_reference_and_offsets_the_default_pose(tmp_path: Path) -> None:
-    from protos.policy import (
-        AUTONOMOUS_OBSERVATION,
-        REFERENCE_FILE,
-        PolicyMetadata,
-        build_rsl_rl_actor,
-        default_metadata,
-        export_rsl_rl_actor,
-    )
+    from protos.policy import AUTONOMOUS_OBSERVATION, REFERENCE_FILE, PolicyMetadata, default_metadata
     from protos.task_command import TaskCommandSpec
+    from services.common.policy_export import build_rsl_rl_actor, export_rsl_rl_actor
 
     robot = g1()
     raw = default_metadata(robot, task="punch").model_dump(by_alias=True) | {

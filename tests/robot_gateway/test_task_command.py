@@ -20,15 +20,9 @@ from fastapi.testclient import TestClient
 from pydantic import SecretStr
 
 from protos.embodiment import g1
-from protos.policy import (
-    AUTONOMOUS_OBSERVATION,
-    REFERENCE_FILE,
-    PolicyMetadata,
-    build_rsl_rl_actor,
-    default_metadata,
-    export_rsl_rl_actor,
-)
+from protos.policy import AUTONOMOUS_OBSERVATION, REFERENCE_FILE, PolicyMetadata, default_metadata
 from protos.task_command import TaskCommandSpec
+from services.common.policy_export import build_rsl_rl_actor, export_rsl_rl_actor
 from services.robot_gateway.app import create_gateway_app
 from services.robot_gateway.config import GatewaySettings
 from services.robot_gateway.gateway import Gateway
