@@ -392,7 +392,7 @@ def create_app(settings: PriorSettings | None = None) -> FastAPI:
     """The prior server app (``dreamctl serve prior``)."""
     settings = settings or load_settings(PriorSettings)
     store = ArtifactStore.from_settings(settings)
-    registry = ModelRegistry(store, settings.checkpoints)
+    registry = ModelRegistry(store, settings.checkpoints, settings.device, settings.mixed_precision)
     clients: list[redis.Redis] = []
 
     def run(items: Sequence[Prepared]) -> list[BatchOutcome]:

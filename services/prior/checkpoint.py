@@ -80,19 +80,27 @@ def save_checkpoint(
     ema: dict[str, torch.Tensor] | None = None,
     optimizer: torch.optim.Optimizer | None = None,
 ) -> Path:
-    """Write a checkpoint directory (files written atomically one by one, config last)."""
+    """Write a checkpoint directory (files written atomically one by one, config last).
+
+    Tensors are written from the CPU whatever device they train on, and ``load_checkpoint`` reads
+    them onto the CPU: a checkpoint moves between devices (callers ``.to(device)``).
+    """
     path.mkdir(parents=True, exist_ok=True)
     tmp = path / ".tmp.safetensors"
-    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(tmp))
+
+    def host(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
+
+    save_file(host(model.state_dict()), str(tmp))
     tmp.replace(path / "model.safetensors")
-    save_file({"mean": mean.float().contiguous(), "std": std.float().contiguous()}, str(tmp))
+    save_file(host({"mean": mean.float(), "std": std.float()}), str(tmp))
     tmp.replace(path / "stats.safetensors")
     if ema is not None:
-        save_file({k: v.contiguous() for k, v in ema.items()}, str(tmp))
+        save_file(host(ema), str(tmp))
         tmp.replace(path / "ema.safetensors")
     if optimizer is not None:
         tensors, meta = _flatten_optim(optimizer.state_dict())
-        save_file(tensors, str(tmp))
+        save_file(host(tensors), str(tmp))
         tmp.replace(path / "optim.safetensors")
         atomic_write_json(path / "optim.json", meta)
     config = {

@@ -60,6 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--init-from", type=Path, help="MDM checkpoint (.pt) to initialise the base branch")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    _device_arguments(t)
     t.add_argument("--no-resume", action="store_true", help="start over even if --out has a checkpoint")
     t.set_defaults(func=_train)
 
@@ -89,6 +90,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--preset", default="fast", help="guidance preset: fast (default) or omnicontrol")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", type=Path, required=True, help="directory for sample_XX.npz + samples.json")
+    _device_arguments(s)
     s.set_defaults(func=_sample)
     _add_eval(ps)
     _add_baseline(ps)
@@ -110,6 +112,7 @@ def _add_server(sub: argparse._SubParsersAction, ps: argparse._SubParsersAction)
         help="checkpoint directory or id under $DREAMCTL_HOME/checkpoints (repeatable; first = default)",
     )
     p.add_argument("--threads", type=int, help="torch threads")
+    _device_arguments(p)
     add_serve_arguments(p, default_port=8102)
     p.set_defaults(func=_serve)
 
@@ -119,6 +122,7 @@ def _add_server(sub: argparse._SubParsersAction, ps: argparse._SubParsersAction)
     ):
         w = ps.add_parser(name, help=f"run {what}")
         w.add_argument("--threads", type=int, help="torch threads")
+        _device_arguments(w)
         w.add_argument("--max-jobs", type=int, help="exit after this many jobs (default: until SIGTERM)")
         w.set_defaults(func=func)
 
@@ -140,6 +144,29 @@ def _add_server(sub: argparse._SubParsersAction, ps: argparse._SubParsersAction)
     b.set_defaults(func=_bench_server)
 
 
+def _device_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", help="torch device: cpu (default), cuda, cuda:N (DREAMCTL_PRIOR_DEVICE)")
+    p.add_argument(
+        "--mixed-precision",
+        action="store_true",
+        default=None,
+        help="bf16 autocast for the transformer (DREAMCTL_PRIOR_MIXED_PRECISION)",
+    )
+
+
+def _device_of(args: argparse.Namespace) -> tuple[str, bool]:
+    """``--device`` / ``--mixed-precision``, else the settings', checked (``InvalidInput --device``)."""
+    from services.common.devices import torch_device
+    from services.common.settings import load_settings
+    from services.prior.config import PriorSettings
+
+    settings = load_settings(PriorSettings)
+    device = args.device or settings.device
+    torch_device(device, "--device")
+    amp = settings.mixed_precision if args.mixed_precision is None else bool(args.mixed_precision)
+    return device, amp
+
+
 def _settings_with(args: argparse.Namespace, **fields: object) -> object:
     from services.common.settings import load_settings
     from services.prior.config import PriorSettings
@@ -151,14 +178,18 @@ def _settings_with(args: argparse.Namespace, **fields: object) -> object:
 def _serve(args: argparse.Namespace) -> int:
     from services.common.cli_groups import run_app
 
-    settings = _settings_with(args, checkpoints=args.checkpoint, torch_threads=args.threads)
+    device, amp = _device_of(args)
+    settings = _settings_with(
+        args, checkpoints=args.checkpoint, torch_threads=args.threads, device=device, mixed_precision=amp
+    )
     return run_app("services.prior.app:create_app", args, settings=settings)
 
 
 def _worker(args: argparse.Namespace) -> int:
     from services.prior.worker import run_worker
 
-    settings = _settings_with(args, torch_threads=args.threads)
+    device, amp = _device_of(args)
+    settings = _settings_with(args, torch_threads=args.threads, device=device, mixed_precision=amp)
     run_worker(settings, max_jobs=args.max_jobs)  # type: ignore[arg-type]
     return 0
 
@@ -166,7 +197,8 @@ def _worker(args: argparse.Namespace) -> int:
 def _train_worker(args: argparse.Namespace) -> int:
     from services.prior.train_worker import run_train_worker
 
-    settings = _settings_with(args, torch_threads=args.threads)
+    device, amp = _device_of(args)
+    settings = _settings_with(args, torch_threads=args.threads, device=device, mixed_precision=amp)
     run_train_worker(settings, max_jobs=args.max_jobs)  # type: ignore[arg-type]
     return 0
 
@@ -352,8 +384,19 @@ def _train(args: argparse.Namespace) -> int:
     cfg = replace(cfg, seed=args.seed, **{k: v for k, v in overrides.items() if v is not None})
     if args.init_from:
         cfg = replace(cfg, init_from=str(args.init_from))
+    device, amp = _device_of(args)
     datasets, weights, mean, std = load_mixture(args.dataset, split="train")
-    result = train(args.out, datasets, weights, mean, std, cfg, resume=not args.no_resume)
+    result = train(
+        args.out,
+        datasets,
+        weights,
+        mean,
+        std,
+        cfg,
+        resume=not args.no_resume,
+        device=device,
+        mixed_precision=amp,
+    )
     print(
         json.dumps(
             {
@@ -432,7 +475,8 @@ def _sample(args: argparse.Namespace) -> int:
         m = re.match(r"^body\.(constraints|filters)\.(\d+)(.*)$", exc.field)
         flag = f"--{m[1][:-1]}[{m[2]}]{m[3]}" if m else exc.field
         raise InvalidInput(flag, exc.reason) from None
-    pipe = load_pipeline(args.checkpoint)
+    device, amp = _device_of(args)
+    pipe = load_pipeline(args.checkpoint, device=device, mixed_precision=amp)
     rounds: list[BatchOutcome] = []
     while (part := next_round(prepared, rounds)) is not None:
         rounds.extend(run_batch(pipe, [part]))

@@ -9,6 +9,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import NoDecode
 
 from protos.api_prior import MAX_SAMPLES_PER_REQUEST
+from services.common.devices import DEVICE_PATTERN
 from services.common.settings import CommonSettings
 
 __all__ = ["QUEUE_KIND", "TRAIN_QUEUE_KIND", "PriorSettings"]
@@ -41,6 +42,11 @@ class PriorSettings(CommonSettings):
     """Most samples per synchronous request."""
     torch_threads: int | None = Field(default=None, ge=1, le=256)
     """torch intra-op threads of the server / worker (None: torch's choice)."""
+    device: str = Field(default="cpu", pattern=DEVICE_PATTERN)
+    """torch device of the server's, batch workers' and train workers' models: ``cpu``, ``cuda``,
+    ``cuda:N`` (``DREAMCTL_PRIOR_DEVICE``; a worker pinned to one GPU: ``cuda:1``)."""
+    mixed_precision: bool = False
+    """bf16 autocast for the transformer's forward (sampling and training; guidance float32)."""
     queue_prefix: str = Field(default="dreamctl", pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
     """Prefix of every Redis key of the service (tests use their own to share one server)."""
     claim_idle_ms: int = Field(default=60_000, ge=100)

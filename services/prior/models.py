@@ -99,7 +99,17 @@ class ModelRegistry:
     own thread.
     """
 
-    def __init__(self, store: ArtifactStore, checkpoints: Sequence[str]) -> None:
+    def __init__(
+        self,
+        store: ArtifactStore,
+        checkpoints: Sequence[str],
+        device: str = "cpu",
+        mixed_precision: bool = False,
+    ) -> None:
+        self.device = device
+        """torch device the pipelines load on (``PriorSettings.device``)."""
+        self.mixed_precision = mixed_precision
+        """bf16 autocast of their transformers (``PriorSettings.mixed_precision``)."""
         models: dict[str, RegisteredModel] = {}
         for i, value in enumerate(checkpoints):
             mid, path = resolve_checkpoint(store, value, f"checkpoint[{i}]")
@@ -160,7 +170,9 @@ class ModelRegistry:
             path = self.models[model_id].path
         with self._load_lock:
             if model_id not in self._pipelines:
-                self._pipelines[model_id] = load_pipeline(path)
+                self._pipelines[model_id] = load_pipeline(
+                    path, device=self.device, mixed_precision=self.mixed_precision
+                )
             return self._pipelines[model_id]
 
     def info(self) -> list[ModelInfo]:

@@ -3,6 +3,11 @@
 ``PriorPipeline.sample`` draws B clips of N frames for B texts with optional spatial constraints,
 classifier-free guidance (conditional and unconditional passes batched into one forward), and a
 guidance preset (``services.prior.guidance.PRESETS``).
+
+Devices: the pipeline runs on ``device`` (``cpu`` by default; ``cuda[:N]``). Noise is drawn on
+the CPU from the caller's generators and moved, so a seed gives the same draw on every device (up
+to float rounding); with ``mixed_precision`` the transformer's forward runs under bf16 autocast
+while the guidance gradients stay float32. Outputs come back on the CPU.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from dataclasses import dataclass, field
 import torch
 
 from protos.motion import decode_keypoints_torch
+from services.common.devices import autocast, torch_device
 from services.prior.guidance import (
     GuidancePreset,
     bone_lengths,
@@ -69,11 +75,15 @@ class PriorPipeline:
         mean: torch.Tensor,
         std: torch.Tensor,
         text_encoder: TextEncoderFn,
+        device: str | torch.device = "cpu",
+        mixed_precision: bool = False,
     ) -> None:
-        self.model = model.eval()
+        self.device = device if isinstance(device, torch.device) else torch_device(device)
+        self.mixed_precision = mixed_precision
+        self.model = model.eval().to(self.device)
         self.schedule = schedule
-        self.mean = mean.float()
-        self.std = std.float()
+        self.mean = mean.float().to(self.device)
+        self.std = std.float().to(self.device)
         self.encode_text = text_encoder
         self._respaced: dict[int, CosineSchedule] = {}
 
@@ -88,13 +98,15 @@ class PriorPipeline:
 
     def _predict_x0(self, x, t, emb, fmask, hint, hmask, cfg_scale):  # type: ignore[no-untyped-def]
         B = x.shape[0]
-        tt = torch.full((2 * B,), int(t), dtype=torch.long)
-        keep = torch.cat([torch.ones(B), torch.zeros(B)])
+        tt = torch.full((2 * B,), int(t), dtype=torch.long, device=x.device)
+        keep = torch.cat([torch.ones(B, device=x.device), torch.zeros(B, device=x.device)])
         h2 = None if hint is None else torch.cat([hint, hint])
         m2 = None if hmask is None else torch.cat([hmask, hmask])
-        out = self.model(
-            torch.cat([x, x]), tt, torch.cat([emb, emb]), torch.cat([fmask, fmask]), keep, h2, m2
-        )
+        with autocast(self.device, self.mixed_precision):
+            out = self.model(
+                torch.cat([x, x]), tt, torch.cat([emb, emb]), torch.cat([fmask, fmask]), keep, h2, m2
+            )
+        out = out.float()
         cond, uncond = out[:B], out[B:]
         return uncond + cfg_scale * (cond - uncond)
 
@@ -132,7 +144,7 @@ class PriorPipeline:
         m = torch.zeros_like(raw)
         v = torch.zeros_like(raw)
         w = hmask.to(raw.dtype)
-        rows = torch.arange(raw.shape[0])  # rows still being refined
+        rows = torch.arange(raw.shape[0], device=raw.device)  # rows still being refined
         for i in range(iters):
             r = raw[rows]
             with torch.enable_grad():
@@ -181,14 +193,17 @@ class PriorPipeline:
         """
         t0 = time.perf_counter()
         B = len(texts)
-        emb = self.encode_text(texts)
+        dev = self.device
+        emb = self.encode_text(texts).to(dev)
         t_text = time.perf_counter()
-        fmask = torch.ones(B, num_frames, dtype=torch.bool)
+        fmask = torch.ones(B, num_frames, dtype=torch.bool, device=dev)
         guided = hint is not None and hint_mask is not None and bool(hint_mask.any())
         if not guided:
             hint = hint_mask = None
+        else:
+            hint, hint_mask = hint.to(dev), hint_mask.to(dev)  # type: ignore[union-attr]
         sched = self._sched(preset.steps)
-        x = _randn((B, num_frames, self.mean.numel()), generator)
+        x = _randn((B, num_frames, self.mean.numel()), generator).to(dev)
         for i in reversed(range(len(sched))):
             t = int(sched.timesteps[i])
             x0 = self._predict_x0(x, t, emb, fmask, hint, hint_mask, preset.cfg_scale)
@@ -203,7 +218,7 @@ class PriorPipeline:
                 if guided and preset.target == "mean":
                     scale = omnicontrol_step(hint_mask, var, preset)  # type: ignore[arg-type]
                     mean = self._guide_mean(mean, hint, hint_mask, iters, scale)
-                noise = _randn(tuple(x.shape), generator) if i > 0 else torch.zeros_like(x)
+                noise = _randn(tuple(x.shape), generator).to(dev) if i > 0 else torch.zeros_like(x)
                 x = mean + (var**0.5) * noise
             else:
                 a = float(sched.alphas_cumprod[i])
@@ -225,19 +240,32 @@ class PriorPipeline:
         kp = decode_keypoints_torch(feats)
         err = constraint_error(feats, hint, hint_mask) if guided else torch.zeros(B)  # type: ignore[arg-type]
         timings = {"text_s": t_text - t0, "denoise_s": t_loop - t_text, "total_s": time.perf_counter() - t0}
-        return SampleOutput(feats, kp, err, timings)
+        return SampleOutput(feats.cpu(), kp.cpu(), err.cpu(), timings)
 
 
-def load_pipeline(path: object, use_ema: bool = True) -> PriorPipeline:
-    """A pipeline from a checkpoint directory (EMA weights when present and ``use_ema``)."""
+def load_pipeline(
+    path: object, use_ema: bool = True, device: str = "cpu", mixed_precision: bool = False
+) -> PriorPipeline:
+    """A pipeline from a checkpoint directory (EMA weights when present and ``use_ema``).
+
+    The checkpoint loads on the CPU whatever device it was trained on, then moves to ``device``
+    (``torch_device``: InvalidInput "device" for one this machine lacks).
+    """
     from pathlib import Path
 
     from services.prior.checkpoint import load_checkpoint
     from services.prior.text_encoder import get_text_encoder
 
+    dev = torch_device(device)
     ck = load_checkpoint(Path(str(path)))
     if use_ema and ck.ema is not None:
         ck.model.load_state_dict(ck.ema)
     return PriorPipeline(
-        ck.model, CosineSchedule(ck.schedule), ck.mean, ck.std, get_text_encoder(ck.text_encoder)
+        ck.model,
+        CosineSchedule(ck.schedule),
+        ck.mean,
+        ck.std,
+        get_text_encoder(ck.text_encoder),
+        device=dev,
+        mixed_precision=mixed_precision,
     )

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from services.common.devices import autocast, torch_device
 from services.prior.checkpoint import load_checkpoint, load_mdm_weights, save_checkpoint
 from services.prior.data import MixtureSampler, MotionClip, sample_hints
 from services.prior.model import PRESETS, ControlledMotionModel, ModelConfig
@@ -109,6 +110,8 @@ def train(
     model_config: ModelConfig | None = None,
     progress: bool = True,
     on_step: StepHook | None = None,
+    device: str = "cpu",
+    mixed_precision: bool = False,
 ) -> TrainResult:
     """Train (or resume) a prior into the checkpoint directory ``out``.
 
@@ -123,7 +126,12 @@ def train(
         model_config: Architecture (default: the preset ``config.model``).
         progress: Show a progress bar.
         on_step: Hook after each step; ``"save"`` saves a checkpoint now, ``"stop"`` saves and returns.
+        device: Where the model trains (``cpu``, ``cuda[:N]``). Data, noise, timesteps and hints
+            are drawn on the CPU from the seeded generator and moved, so a seed gives the same
+            batches on every device; checkpoints load on any device (``map_location``).
+        mixed_precision: bf16 autocast for the transformer's forward (loss and optimiser float32).
     """
+    dev = torch_device(device)
     if config.threads:
         torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
@@ -135,13 +143,14 @@ def train(
     step = 0
     if resume and (out / "config.json").is_file():
         ck = load_checkpoint(out, with_optimizer=True)
-        model, step = ck.model, ck.step
+        model, step = ck.model.to(dev), ck.step
         log.info("resuming %s at step %d", out, step)
     else:
         model = ControlledMotionModel(mcfg)
         if config.init_from:
             keys = load_mdm_weights(model, Path(config.init_from))
             log.info("initialised %d tensors from %s", len(keys), config.init_from)
+        model = model.to(dev)
         ck = None
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     if ck is not None and ck.optim_state is not None:
@@ -179,9 +188,19 @@ def train(
         keep = (torch.rand(B, generator=gen) >= mcfg.text_dropout).float()
         raw = batch.x0 * std_t + mean_t
         hint, hmask = sample_hints(raw, batch.frame_mask, gen, config.hint_none_prob)
-        pred = model(xt, sched.timesteps[t_idx], encoder(batch.texts), batch.frame_mask, keep, hint, hmask)
-        m = batch.frame_mask[..., None].float()
-        loss = (((pred - batch.x0) ** 2) * m).sum() / (m.sum() * batch.x0.shape[-1])
+        x0, fmask = batch.x0.to(dev), batch.frame_mask.to(dev)
+        with autocast(dev, mixed_precision):
+            pred = model(
+                xt.to(dev),
+                sched.timesteps[t_idx].to(dev),
+                encoder(batch.texts).to(dev),
+                fmask,
+                keep.to(dev),
+                None if hint is None else hint.to(dev),
+                None if hmask is None else hmask.to(dev),
+            )
+        m = fmask[..., None].float()
+        loss = (((pred.float() - x0) ** 2) * m).sum() / (m.sum() * x0.shape[-1])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)

@@ -184,7 +184,18 @@ class TrainingHandler:
             s.train_cancel_poll_s,
         )
         ctx.progress(min(0.99, start / cfg.steps), f"training from step {start}/{cfg.steps}")
-        result = train(checkpoint, datasets, weights, mean, std, cfg, progress=False, on_step=reporter)
+        result = train(
+            checkpoint,
+            datasets,
+            weights,
+            mean,
+            std,
+            cfg,
+            progress=False,
+            on_step=reporter,
+            device=s.device,
+            mixed_precision=s.mixed_precision,
+        )
         if result.stopped:
             logger.info("training %s cancelled (or taken over) at step %d", job.id, result.step)
             return {"cancelled": True, "step": result.step}

@@ -43,7 +43,10 @@ class BatchHandler:
 
         with self._lock:
             if checkpoint not in self._pipelines:
-                self._pipelines[checkpoint] = load_pipeline(Path(checkpoint))
+                s = self.service.settings
+                self._pipelines[checkpoint] = load_pipeline(
+                    Path(checkpoint), device=s.device, mixed_precision=s.mixed_precision
+                )
             return self._pipelines[checkpoint]
 
     def __call__(self, job: JobState, ctx: JobContext) -> dict[str, Any]:
