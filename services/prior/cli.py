@@ -551,6 +551,7 @@ def _add_eval(ps: argparse._SubParsersAction) -> None:
     e.add_argument("--batch-size", type=int, default=16)
     e.add_argument("--preset", default="fast", help="guidance preset: fast (default) or omnicontrol")
     e.add_argument("--rows", default="text_only,controlled", help="generated rows, comma-separated")
+    _device_arguments(e)
     e.add_argument(
         "--control-keypoint",
         action="append",
@@ -614,6 +615,9 @@ def _eval(args: argparse.Namespace) -> int:
             _fit_evaluator(args.dataset, "train", evaluator, {"seed": args.seed})
             trained = True
     meta = {"dataset": str(args.dataset), "split": args.split, "evaluator_trained_here": trained}
-    report = run_eval(args.checkpoint, evaluator, windows, args.out, cfg, meta=meta)
+    device, amp = _device_of(args)
+    report = run_eval(
+        args.checkpoint, evaluator, windows, args.out, cfg, meta=meta, device=device, mixed_precision=amp
+    )
     print(report_markdown(report))
     return 0

@@ -478,15 +478,21 @@ def run_eval(
     filters: Sequence[Filter] = DEFAULT_FILTERS,
     meta: Mapping[str, Any] | None = None,
     progress: bool = True,
+    device: str = "cpu",
+    mixed_precision: bool = False,
 ) -> dict[str, Any]:
-    """Load a checkpoint and an evaluator, ``evaluate``, write ``out`` (JSON) and its ``.md`` table."""
+    """Load a checkpoint and an evaluator, ``evaluate``, write ``out`` (JSON) and its ``.md`` table.
+
+    The prior samples on ``device`` (``load_pipeline``); the small embedding evaluator and F_post
+    run on the CPU.
+    """
     from services.prior.eval_model import load_evaluator
     from services.prior.pipeline import load_pipeline
 
     (config or EvalConfig()).validate()
     t0 = time.perf_counter()
     ev = load_evaluator(Path(evaluator))
-    pipe = load_pipeline(Path(checkpoint))
+    pipe = load_pipeline(Path(checkpoint), device=device, mixed_precision=mixed_precision)
     load_s = time.perf_counter() - t0
     info = {
         "checkpoint": str(checkpoint),
