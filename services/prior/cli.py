@@ -142,6 +142,11 @@ def _add_server(sub: argparse._SubParsersAction, ps: argparse._SubParsersAction)
     b.add_argument("--threads", type=int, help="torch threads of the server and the offline arm")
     b.add_argument("--port", type=int, default=0, help="server port (0: a free one)")
     b.set_defaults(func=_bench_server)
+    from services.prior.bench_device import add_arguments as device_bench_arguments
+
+    d = bench.add_parser("prior-device", help="prior training steps/s and fast-preset s/sample, GPU vs CPU")
+    device_bench_arguments(d)
+    d.set_defaults(func=_bench_device)
 
 
 def _device_arguments(p: argparse.ArgumentParser) -> None:
@@ -201,6 +206,12 @@ def _train_worker(args: argparse.Namespace) -> int:
     settings = _settings_with(args, torch_threads=args.threads, device=device, mixed_precision=amp)
     run_train_worker(settings, max_jobs=args.max_jobs)  # type: ignore[arg-type]
     return 0
+
+
+def _bench_device(args: argparse.Namespace) -> int:
+    from services.prior.bench_device import run
+
+    return run(args)
 
 
 def _bench_server(args: argparse.Namespace) -> int:

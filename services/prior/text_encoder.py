@@ -14,12 +14,47 @@ import threading
 from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Protocol
 
 import torch
 
 from protos.errors import InvalidInput
 
-__all__ = ["TextEncoder", "get_text_encoder"]
+__all__ = ["FixedTextEncoder", "TextEncoder", "TextEncoderLike", "get_text_encoder"]
+
+
+class TextEncoderLike(Protocol):
+    """What the prior needs of a text encoder: its size and prompts → (B, dim) CPU float32."""
+
+    dim: int
+
+    def __call__(self, texts: Sequence[str]) -> torch.Tensor:
+        """Embed prompts."""
+        ...
+
+
+class FixedTextEncoder:
+    """A seeded random unit embedding per distinct prompt, no model.
+
+    For benchmarks that time the prior on machines without the MiniLM weights; never for a model
+    anyone samples from.
+    """
+
+    def __init__(self, dim: int = 384, seed: int = 0) -> None:
+        self.dim = dim
+        self._seed = seed
+        self._cache: dict[str, torch.Tensor] = {}
+
+    def __call__(self, texts: Sequence[str]) -> torch.Tensor:
+        """(B,) prompts → (B, dim); the empty prompt maps to zeros, as :class:`TextEncoder`."""
+        out = []
+        for t in texts:
+            if t not in self._cache:
+                g = torch.Generator().manual_seed(self._seed + sum(map(ord, t)) * 7919 + len(t))
+                e = torch.randn(self.dim, generator=g)
+                self._cache[t] = torch.zeros(self.dim) if not t else e / e.norm()
+            out.append(self._cache[t])
+        return torch.stack(out) if out else torch.zeros(0, self.dim)
 
 
 class TextEncoder:

@@ -26,7 +26,7 @@ from services.prior.checkpoint import load_checkpoint, load_mdm_weights, save_ch
 from services.prior.data import MixtureSampler, MotionClip, sample_hints
 from services.prior.model import PRESETS, ControlledMotionModel, ModelConfig
 from services.prior.schedule import CosineSchedule, ScheduleConfig
-from services.prior.text_encoder import get_text_encoder
+from services.prior.text_encoder import TextEncoderLike, get_text_encoder
 
 __all__ = ["TRAIN_PRESETS", "StepAction", "StepHook", "TrainConfig", "TrainResult", "train"]
 
@@ -112,6 +112,7 @@ def train(
     on_step: StepHook | None = None,
     device: str = "cpu",
     mixed_precision: bool = False,
+    text_encoder: TextEncoderLike | None = None,
 ) -> TrainResult:
     """Train (or resume) a prior into the checkpoint directory ``out``.
 
@@ -130,6 +131,8 @@ def train(
             are drawn on the CPU from the seeded generator and moved, so a seed gives the same
             batches on every device; checkpoints load on any device (``map_location``).
         mixed_precision: bf16 autocast for the transformer's forward (loss and optimiser float32).
+        text_encoder: Encoder to use instead of ``config.text_encoder``'s (benchmarks without the
+            MiniLM weights); anything with ``dim`` and ``__call__(texts) -> (B, dim)``.
     """
     dev = torch_device(device)
     if config.threads:
@@ -137,7 +140,7 @@ def train(
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     sched = CosineSchedule(ScheduleConfig())
-    encoder = get_text_encoder(config.text_encoder)
+    encoder = text_encoder or get_text_encoder(config.text_encoder)
     mcfg = model_config or PRESETS[config.model]
     mcfg = ModelConfig(**{**asdict(mcfg), "text_dim": encoder.dim})
     step = 0

@@ -90,3 +90,16 @@ def test_checkpoint_round_trip_and_mixed_precision_on_cpu(
     assert float(b.control_error_m[0]) < max(0.05, 2 * float(a.control_error_m[0]))
     rel = (a.features - b.features).abs().mean() / a.features.abs().mean()
     assert float(rel) < 0.2, float(rel)
+
+
+def test_device_bench_prints_one_json_line_per_figure_with_the_cpu_beside_it(capsys) -> None:
+    import json
+
+    from services.prior.bench_device import main as bench_main
+
+    assert bench_main(["--quick", "--device", "cpu"]) == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
+    assert [x["figure"] for x in lines] == ["prior_train_steps_per_s", "prior_fast_s_per_sample"]
+    for x in lines:
+        assert x["reference"]["device"] == "cpu" and x["ours"]["value"] > 0 and x["ratio"] > 0
+    assert bench_main(["--device", "gpu"]) == 2
