@@ -15,6 +15,7 @@ from typing import Any
 from protos.errors import InvalidInput
 from services.common.cli_groups import subgroup
 from services.common.g1_scene import PHYSICS_HZ
+from services.robot_gateway import bridge_cli
 
 __all__ = ["register"]
 
@@ -26,6 +27,29 @@ def _zenoh_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help="zenoh endpoint")
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="zenoh endpoint")
     p.add_argument("--zenoh-config", type=Path, help="zenoh JSON5 config file to start from")
+
+
+def _robot_side_args(p: argparse.ArgumentParser) -> None:
+    """Zenoh options of whatever is the robot toward the gateway (sim robot, robot bridge)."""
+    _zenoh_args(p)
+    p.add_argument("--acl", action="store_true", help="enforce the robot ACL: only 'gateway' commands")
+    p.add_argument("--gateway-user", action="append", help="user allowed to command (with --acl)")
+    p.add_argument("--dictionary", type=Path, help="user:password file for connecting peers")
+
+
+def _robot_session(args: argparse.Namespace) -> Any:
+    """The Zenoh session of the robot side (``_robot_side_args``), shared by sim robot and bridge."""
+    from services.robot_gateway.zenoh_io import open_session, robot_acl, zenoh_config
+
+    acl = robot_acl(tuple(args.gateway_user or ("gateway",))) if args.acl else None
+    zconf = zenoh_config(
+        listen=args.listen or (),
+        connect=args.connect or (),
+        base_file=args.zenoh_config,
+        dictionary_file=args.dictionary,
+        acl=acl,
+    )
+    return open_session(zconf)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -59,8 +83,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _zenoh_args(est)
     est.set_defaults(func=_estop)
 
-    sim = sub.add_parser("sim-robot", help="MuJoCo G1 speaking the robot protocol over Zenoh")
-    _zenoh_args(sim)
+    sim = sub.add_parser("sim-robot", help="MuJoCo G1 speaking the robot protocol over Zenoh (or DDS)")
     sim.add_argument("--task", default="none", help="task scene (none, punch, ...)")
     sim.add_argument(
         "--physics-hz",
@@ -85,11 +108,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--video-fps", type=float, default=25.0, help="frame rate of the .gif (default 25)")
     sim.add_argument("--duration", type=float, help="stop after this many seconds")
     sim.add_argument("--stats-out", type=Path, help="write latency/loop statistics JSON here at exit")
-    sim.add_argument("--acl", action="store_true", help="enforce the robot ACL: only 'gateway' commands")
-    sim.add_argument("--gateway-user", action="append", help="user allowed to command (with --acl)")
-    sim.add_argument("--dictionary", type=Path, help="user:password file for connecting peers")
+    _robot_side_args(sim)
     sim.add_argument("--realtime-priority", type=int, help="SCHED_FIFO priority (needs root)")
+    bridge_cli.add_sim_dds_arguments(sim)
     sim.set_defaults(func=_sim_robot)
+    bridge_cli.register(sub, _robot_side_args)
 
     serve = subgroup(sub, "serve", "run a service's HTTP API").add_parser(
         "gateway", help="the robot gateway (settings from DREAMCTL_GATEWAY_*)"
@@ -242,10 +265,11 @@ def _estop(args: argparse.Namespace) -> int:
 
 
 def _sim_robot(args: argparse.Namespace) -> int:
+    if args.dds:
+        return bridge_cli.run_dds_sim(args)
     if args.video is not None and "DISPLAY" not in os.environ:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; read at import
     from services.robot_gateway.sim_node import SimNodeConfig, SimRobotNode, write_stats
-    from services.robot_gateway.zenoh_io import open_session, robot_acl, zenoh_config
 
     config = SimNodeConfig(
         robot_id=args.robot_id or "g1",
@@ -260,15 +284,7 @@ def _sim_robot(args: argparse.Namespace) -> int:
     from services.robot_gateway.scheduler import set_realtime
 
     set_realtime(args.realtime_priority)  # before the session: Zenoh's threads inherit it
-    acl = robot_acl(tuple(args.gateway_user or ("gateway",))) if args.acl else None
-    zconf = zenoh_config(
-        listen=args.listen or (),
-        connect=args.connect or (),
-        base_file=args.zenoh_config,
-        dictionary_file=args.dictionary,
-        acl=acl,
-    )
-    session = open_session(zconf)
+    session = _robot_session(args)
     node = SimRobotNode(config, session)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: node.stop())
