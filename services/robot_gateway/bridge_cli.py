@@ -71,6 +71,9 @@ def register(sub: argparse._SubParsersAction, robot_side_args: Any) -> None:
 
 
 def _bridge_settings(args: argparse.Namespace) -> Any:
+    from pydantic import ValidationError
+
+    from protos.errors import InvalidInput
     from services.robot_gateway.unitree_bridge import BridgeSettings
 
     overrides = {
@@ -86,7 +89,11 @@ def _bridge_settings(args: argparse.Namespace) -> Any:
         "dry_run": True if args.dry_run else None,
         "latency_tag": True if args.latency_tag else None,
     }
-    return BridgeSettings(**{k: v for k, v in overrides.items() if v is not None})
+    try:
+        return BridgeSettings(**{k: v for k, v in overrides.items() if v is not None})
+    except ValidationError as exc:  # name the setting, never a traceback
+        first = exc.errors()[0]
+        raise InvalidInput(".".join(str(p) for p in first["loc"]) or "settings", first["msg"]) from None
 
 
 def _bridge(args: argparse.Namespace) -> int:
