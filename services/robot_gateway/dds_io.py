@@ -16,6 +16,7 @@ from typing import Any, TypeVar
 
 from cyclonedds.core import Listener
 from cyclonedds.domain import Domain, DomainParticipant
+from cyclonedds.idl import IdlStruct
 from cyclonedds.internal import InvalidSample
 from cyclonedds.pub import DataWriter
 from cyclonedds.qos import Policy, Qos
@@ -31,7 +32,7 @@ logger = logging.getLogger(__name__)
 MAX_DOMAIN_ID = 232
 """Largest DDS domain id with the standard port mapping (7400 + 250·id must stay below 65536)."""
 
-_T = TypeVar("_T")
+_T = TypeVar("_T", bound=IdlStruct)
 _DOMAINS: dict[int, tuple[Domain, str]] = {}
 """Domains configured in this process (Cyclone allows one configuration per domain id and process)."""
 

@@ -161,9 +161,17 @@ class DdsSimRobot:
             slot = tick % _RING
             if tick and self._tx_tick[slot] == tick:
                 self.latency_ns.append(rx - int(self._tx_ns[slot]))
-        body = {name: targets.body(name) for name in ("q", "dq", "tau", "kp", "kd")}
-        damping = not body["kp"].any() and bool(body["kd"].any())
-        cmd = CommandMsg(flags=CMD_FLAG_DAMPING if damping else 0, hand_cmd=self._hand_cmd.copy(), **body)
+        kp, kd = targets.body("kp"), targets.body("kd")
+        damping = not kp.any() and bool(kd.any())
+        cmd = CommandMsg(
+            flags=CMD_FLAG_DAMPING if damping else 0,
+            q=targets.body("q"),
+            dq=targets.body("dq"),
+            tau=targets.body("tau"),
+            kp=kp,
+            kd=kd,
+            hand_cmd=self._hand_cmd.copy(),
+        )
         self.sim.apply(cmd, rx)
         self.commands_applied += 1
         self._first_rx_ns = self._first_rx_ns or rx

@@ -307,3 +307,25 @@ def test_policy_through_gateway_bridge_and_dds_sim_robot(
     assert sim["commands_applied"] > 3.0 * 100 * 0.5  # the bridge's 100 Hz stream reached the motors
     assert br["commands_accepted"] > 50 and br["limit_rejections"] == 0
     assert br["estops"] == 0 and br["states_forwarded"] > 0  # the HTTP e-stop came as a damping command
+
+
+@pytest.mark.parametrize(
+    ("argv", "env", "field"),
+    [
+        (["--dds-domain", "999"], {}, "dds_domain"),
+        ([], {"DREAMCTL_BRIDGE_HANDS": "paws"}, "hands"),
+        (["--publish-hz", "0"], {}, "publish_hz"),
+    ],
+)
+def test_bad_bridge_settings_exit_2_naming_the_field(
+    argv: list[str], env: dict[str, str], field: str
+) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.cli", "robot-bridge", "unitree", *argv],
+        env=os.environ | env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert f"dreamctl: error: {field}:" in proc.stderr
