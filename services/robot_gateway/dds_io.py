@@ -1,5 +1,11 @@
 """Cyclone DDS participants, readers and writers for the Unitree topics (``cyclonedds`` on PyPI).
 
+Raw paths (:meth:`DdsLink.raw_writer`, :meth:`DdsLink.raw_reader`) move already-serialised
+samples (the CDR bytes ``unitree_map`` encodes with numpy) through the same ``cyclonedds`` C
+layer its ``DataWriter.write`` / ``DataReader.take`` use, skipping the Python serializer, which
+costs ~1 ms per ``LowState_`` (the topic and its type, hence discovery and matching with the
+robot, are the same).
+
 A :class:`DdsLink` is one participant on one DDS domain, optionally pinned to one network
 interface (the G1's network is ``192.168.123.0/24`` on a wired interface; tests use ``lo``).
 Without an interface, Cyclone's own configuration applies (``CYCLONEDDS_URI`` or its default).
@@ -14,7 +20,8 @@ import logging
 from collections.abc import Callable
 from typing import Any, TypeVar
 
-from cyclonedds.core import Listener
+from cyclonedds._clayer import ddspy_take, ddspy_write
+from cyclonedds.core import DDSException, InstanceState, Listener, SampleState, ViewState
 from cyclonedds.domain import Domain, DomainParticipant
 from cyclonedds.idl import IdlStruct
 from cyclonedds.internal import InvalidSample
@@ -25,7 +32,7 @@ from cyclonedds.topic import Topic
 
 from protos.errors import InvalidInput
 
-__all__ = ["MAX_DOMAIN_ID", "DdsLink", "dds_config_xml"]
+__all__ = ["MAX_DOMAIN_ID", "DdsLink", "RawWriter", "dds_config_xml"]
 
 logger = logging.getLogger(__name__)
 
@@ -111,6 +118,34 @@ class DdsLink:
         self._entities.append(reader)
         return reader
 
+    def raw_writer(self, topic: str, kind: type[_T]) -> RawWriter:
+        """A writer of already-serialised ``kind`` samples on ``topic``."""
+        return RawWriter(self.writer(topic, kind))
+
+    def raw_reader(
+        self, topic: str, kind: type[_T], handler: Callable[[bytes], None], depth: int = 8
+    ) -> DataReader[_T]:
+        """Call ``handler(cdr_bytes)`` for each valid sample on ``topic``, without deserialising it."""
+        mask = SampleState.Any | ViewState.Any | InstanceState.Any
+
+        def on_data(reader: DataReader[_T]) -> None:
+            try:
+                samples = ddspy_take(reader._ref, mask, depth)
+                if isinstance(samples, int):
+                    raise DDSException(samples, f"taking from {topic}")
+                for data, info in samples:
+                    if info.valid_data:
+                        handler(data)
+            except Exception:  # never kill Cyclone's listener thread
+                logger.exception("raw handler for DDS topic %s failed", topic)
+
+        qos = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(depth))
+        reader = DataReader(
+            self.participant, self._topic(topic, kind), qos=qos, listener=Listener(on_data_available=on_data)
+        )
+        self._entities.append(reader)
+        return reader
+
     def close(self) -> None:
         """Stop the readers' callbacks and drop every entity (Cyclone deletes them when unreferenced)."""
         for entity in self._entities:
@@ -118,3 +153,21 @@ class DdsLink:
                 entity.set_listener(None)
         self._entities.clear()
         self._topics.clear()
+
+
+class RawWriter:
+    """Writes serialised samples (XCDR1 bytes with their 4-byte header) through a ``DataWriter``."""
+
+    def __init__(self, writer: DataWriter[Any]) -> None:
+        """Wrap ``writer`` (its topic fixes the type the bytes must encode)."""
+        self.writer = writer
+
+    def write(self, payload: bytes) -> None:
+        """Publish one sample.
+
+        Raises:
+            DDSException: Cyclone refused the write.
+        """
+        ret = ddspy_write(self.writer._ref, payload)
+        if ret < 0:
+            raise DDSException(ret, f"writing {len(payload)} bytes")

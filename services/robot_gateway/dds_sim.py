@@ -5,7 +5,7 @@ damping without a fresh command), but its I/O is ``LowState_`` on ``rt/lowstate`
 ``LowCmd_`` on ``rt/lowcmd`` on a local DDS domain (and, with ``hands``, the Inspire hand topics),
 so the chain gateway → Zenoh → bridge → DDS → MuJoCo runs without hardware.
 
-Every command's CRC is checked the way the robot checks it (:func:`unitree_map.lowcmd_crc`);
+Every command's CRC is checked the way the robot checks it (:func:`unitree_map.decode_lowcmd`);
 a bad one is counted in ``crc_errors`` and dropped: it never reaches the motors. So is a command
 for another ``mode_machine`` (``mode_machine_errors``). ``LowState_.tick`` counts states from 1.
 
@@ -108,6 +108,8 @@ class DdsSimRobot:
         """Commands dropped for a CRC mismatch."""
         self.mode_machine_errors = 0
         """Commands dropped for naming another ``mode_machine``."""
+        self.decode_errors = 0
+        """Samples on ``rt/lowcmd`` that are not a ``LowCmd_`` encoding we read (size, header)."""
         self.commands_received = 0
         """``LowCmd_`` samples received (any)."""
         self.commands_applied = 0
@@ -127,18 +129,24 @@ class DdsSimRobot:
         self._hand_cmd = np.zeros(2)
         self._stop = threading.Event()
         self.link = DdsLink(config.dds_domain, config.dds_interface)
-        self._state_writer = self.link.writer(um.LOWSTATE_TOPIC, LowState_)
-        self.link.reader(um.LOWCMD_TOPIC, LowCmd_, self._on_lowcmd)
+        self._state_writer = self.link.raw_writer(um.LOWSTATE_TOPIC, LowState_)
+        self.link.raw_reader(um.LOWCMD_TOPIC, LowCmd_, self._on_lowcmd)
         self._hand_writer = None
         if config.hands:
             self._hand_writer = self.link.writer(um.INSPIRE_STATE_TOPIC, MotorStates_)
             self.link.reader(um.INSPIRE_CMD_TOPIC, MotorCmds_, self._on_hand_cmd)
 
-    def _on_lowcmd(self, msg: LowCmd_) -> None:
+    def _on_lowcmd(self, payload: bytes) -> None:
         rx = time.monotonic_ns()
         self.commands_received += 1
-        targets = um.lowcmd_targets(msg)
-        if um.lowcmd_crc(msg, targets) != msg.crc:
+        try:
+            msg = um.decode_lowcmd(payload)
+        except ValueError as exc:
+            self.decode_errors += 1
+            logger.warning("LowCmd_ sample dropped: %s", exc)
+            return
+        targets = msg.targets
+        if not msg.crc_ok:
             self.crc_errors += 1
             if self.crc_errors == 1 or self.crc_errors % 100 == 0:
                 logger.warning("LowCmd_ #%d with a bad CRC dropped", self.crc_errors)
@@ -209,7 +217,7 @@ class DdsSimRobot:
             sim.step(sched.tick_deadline_ns)
             if sched.stats.ticks % self.every == 0:
                 tick += 1
-                msg = um.build_lowstate(sim.state(tick), tick, self.config.mode_machine)
+                msg = um.encode_lowstate(sim.state(tick), tick, self.config.mode_machine)
                 self._tx_tick[tick % _RING], self._tx_ns[tick % _RING] = tick, time.monotonic_ns()
                 self._state_writer.write(msg)
                 self.states_sent = tick
@@ -237,6 +245,7 @@ class DdsSimRobot:
             "commands_applied": self.commands_applied,
             "commands_missed": self.commands_missed,
             "crc_errors": self.crc_errors,
+            "decode_errors": self.decode_errors,
             "mode_machine_errors": self.mode_machine_errors,
             "tagged_commands": self.tagged,
             "hand_commands": self.hand_commands,

@@ -143,6 +143,8 @@ class UnitreeBridge:
         self.mode_machine_seen: int | None = None
         self.lowstates = 0
         self.state_crc_errors = 0
+        self.state_decode_errors = 0
+        """``LowState_`` samples that are not the expected encoding (size, header)."""
         self.mode_machine_errors = 0
         self.tick_gaps = 0
         """``LowState_`` lost, from gaps in ``tick`` (meaningful where tick counts states, as in the sim)."""
@@ -176,12 +178,12 @@ class UnitreeBridge:
         self._thread: threading.Thread | None = None
         self.scheduler = DeadlineScheduler(1.0 / settings.publish_hz, spin_s=100e-6, window=20000)
         dry = settings.dry_run
-        self._lowcmd_writer = None if dry else self.link.writer(um.LOWCMD_TOPIC, LowCmd_)
+        self._lowcmd_writer = None if dry else self.link.raw_writer(um.LOWCMD_TOPIC, LowCmd_)
         self._hand_writer = None
         if settings.hands == "inspire":
             self._hand_writer = None if dry else self.link.writer(um.INSPIRE_CMD_TOPIC, MotorCmds_)
             self.link.reader(um.INSPIRE_STATE_TOPIC, MotorStates_, self._on_hand_state)
-        self.link.reader(um.LOWSTATE_TOPIC, LowState_, self._on_lowstate)
+        self.link.raw_reader(um.LOWSTATE_TOPIC, LowState_, self._on_lowstate)
         self._session = session
         self._state_pub = session.declare_publisher(self.keys.state, **STATE_QOS)
         self._subs = [
@@ -191,8 +193,15 @@ class UnitreeBridge:
 
     # ------------------------------------------------------------------ DDS side (listener thread)
 
-    def _on_lowstate(self, msg: LowState_) -> None:
-        if self.settings.check_state_crc and um.lowstate_crc(msg) != msg.crc:
+    def _on_lowstate(self, payload: bytes) -> None:
+        try:
+            msg = um.decode_lowstate(payload, self.settings.check_state_crc)
+        except ValueError as exc:
+            self.state_decode_errors += 1
+            if self.state_decode_errors == 1:
+                logger.warning("LowState_ sample dropped: %s", exc)
+            return
+        if not msg.crc_ok:
             self.state_crc_errors += 1
             if self.state_crc_errors == 1 or self.state_crc_errors % 500 == 0:
                 logger.warning("LowState_ #%d with a bad CRC dropped", self.state_crc_errors)
@@ -212,7 +221,7 @@ class UnitreeBridge:
         self._last_tick = tick
         if not self.ready:
             return
-        state = um.lowstate_to_state(msg, 0, self._hands, STATE_FLAG_DAMPING if self._damping else 0)
+        state = msg.to_state(0, self._hands, STATE_FLAG_DAMPING if self._damping else 0)
         with self._lock:
             self._seq += 1
             state.seq = self._seq
@@ -291,7 +300,7 @@ class UnitreeBridge:
                 targets = um.damping_targets(s.damping_kd, self._q_meas)
                 damping = True
             self._damping = damping
-            msg = um.build_lowcmd(targets, s.mode_machine, reserve=reserve)
+            msg = um.encode_lowcmd(targets, s.mode_machine, reserve=reserve)
             self.lowcmds_sent += 1
             self.damping_sent += damping
             if self._lowcmd_writer is not None:
@@ -383,6 +392,7 @@ class UnitreeBridge:
             "mode_machine": self.mode_machine_seen,
             "lowstates": self.lowstates,
             "state_crc_errors": self.state_crc_errors,
+            "state_decode_errors": self.state_decode_errors,
             "mode_machine_errors": self.mode_machine_errors,
             "tick_gaps": self.tick_gaps,
             "states_forwarded": self.states_forwarded,

@@ -415,3 +415,215 @@ def hand_state(msg: MotorStates_ | MotorCmds_) -> np.ndarray:
         raise ValueError(f"an Inspire message has {INSPIRE_MOTORS} entries, got {len(entries)}")
     q = np.array([e.q for e in entries[:INSPIRE_MOTORS]], dtype=np.float64)
     return np.clip(1.0 - np.array([q[list(INSPIRE_LEFT)].mean(), q[list(INSPIRE_RIGHT)].mean()]), 0.0, 1.0)
+
+
+# ---------------------------------------------------------------------- raw CDR codec (the hot path)
+#
+# cyclonedds' Python serializer costs ~0.3-1 ms per LowCmd_/LowState_ (35 structs of fields), more
+# than the whole 2 ms period on a loaded machine. Both types are @final and fixed-size, so their
+# XCDR1 little-endian encoding is a fixed layout: the 4-byte encapsulation header 00 01 00 00,
+# then every field at its natural alignment counted from the end of the header (so, unlike the C
+# struct, a motor's uint8 ``mode`` packs right after the preceding field). The offsets below are
+# that rule applied to the IDL; tests check the bytes against the types' own ``serialize()``.
+
+CDR_HEADER = b"\x00\x01\x00\x00"
+"""XCDR1, little-endian encapsulation of every sample we write."""
+_H = len(CDR_HEADER)
+LOWCMD_CDR_SIZE = _H + 1000
+"""Serialised ``LowCmd_``: 1004 bytes."""
+LOWSTATE_CDR_SIZE = _H + 2088
+"""Serialised ``LowState_``: 2092 bytes."""
+_CMD_STRIDE, _STATE_STRIDE = 28, 56
+_CMD_MODE = np.array([_H + (2 if k == 0 else _CMD_STRIDE * k) for k in range(MOTOR_SLOTS)])
+_CMD_FLOAT = {name: _H + 4 + 4 * i for i, name in enumerate(("q", "dq", "tau", "kp", "kd"))}
+_CMD_MOTOR_RESERVE, _CMD_RESERVE, _CMD_CRC = _H + 24, _H + 980, _H + 996
+_ST_MODE = np.array([_H + (70 if k == 0 else 68 + _STATE_STRIDE * k) for k in range(MOTOR_SLOTS)])
+_ST_FLOAT = {name: _H + 72 + 4 * i for i, name in enumerate(("q", "dq", "ddq", "tau_est"))}
+_ST_OFFSETS = {"version": 0, "mode_pr": 8, "mode_machine": 9, "tick": 12, "quaternion": 16, "gyroscope": 32}
+_ST_OFFSETS |= {"accelerometer": 44, "rpy": 56, "imu_temperature": 68, "wireless_remote": 2028}
+_ST_OFFSETS |= {"reserve": 2068, "crc": 2084}
+_ST_MOTOR = {"temperature": 88, "vol": 92, "sensor": 96, "motorstate": 104, "reserve": 108}
+
+
+def _strided(
+    buf: bytearray | bytes, offset: int, stride: int, dtype: str, count: int = MOTOR_SLOTS
+) -> np.ndarray:
+    return np.ndarray((count,), dtype=dtype, buffer=buf, offset=offset, strides=(stride,))
+
+
+@dataclass
+class LowCmdView:
+    """A decoded ``LowCmd_`` payload."""
+
+    mode_pr: int
+    mode_machine: int
+    targets: MotorTargets
+    motor_reserve: np.ndarray
+    reserve: np.ndarray
+    crc: int
+
+    @property
+    def crc_ok(self) -> bool:
+        """Whether ``crc`` is the CRC the robot computes for the rest of the message."""
+        rec = _lowcmd_record(self.mode_pr, self.mode_machine, self.targets, self.reserve)
+        rec["motor_cmd"]["reserve"] = self.motor_reserve
+        return struct_crc(rec) == self.crc
+
+
+def encode_lowcmd(
+    targets: MotorTargets, mode_machine: int, mode_pr: int = MODE_PR, reserve: tuple[int, ...] = (0, 0, 0, 0)
+) -> bytes:
+    """The serialised ``LowCmd_`` (the bytes ``build_lowcmd(...).serialize()`` gives), CRC filled in."""
+    res = np.asarray(reserve, dtype=np.uint32)
+    rec = _lowcmd_record(mode_pr, mode_machine, targets, res)
+    buf = bytearray(LOWCMD_CDR_SIZE)
+    buf[:_H] = CDR_HEADER
+    buf[_H], buf[_H + 1] = mode_pr, mode_machine
+    modes = rec["motor_cmd"]["mode"]
+    for k in range(MOTOR_SLOTS):
+        buf[_CMD_MODE[k]] = int(modes[k])
+    for name, offset in _CMD_FLOAT.items():
+        _strided(buf, offset, _CMD_STRIDE, "<f4")[:] = rec["motor_cmd"][name]
+    np.ndarray((4,), "<u4", buf, _CMD_RESERVE)[:] = res
+    np.ndarray((1,), "<u4", buf, _CMD_CRC)[0] = struct_crc(rec)
+    return bytes(buf)
+
+
+def decode_lowcmd(payload: bytes) -> LowCmdView:
+    """Parse a serialised ``LowCmd_``.
+
+    Raises:
+        ValueError: Not a little-endian XCDR1 ``LowCmd_`` of the right size.
+    """
+    if len(payload) != LOWCMD_CDR_SIZE or payload[:_H] != CDR_HEADER:
+        raise ValueError(f"not a LowCmd_ sample ({len(payload)} bytes, header {payload[:_H].hex()})")
+    t = MotorTargets(mode=np.frombuffer(payload, np.uint8)[_CMD_MODE].copy())
+    for name, offset in _CMD_FLOAT.items():
+        setattr(t, name, _strided(payload, offset, _CMD_STRIDE, "<f4").astype(np.float64))
+    return LowCmdView(
+        mode_pr=payload[_H],
+        mode_machine=payload[_H + 1],
+        targets=t,
+        motor_reserve=_strided(payload, _CMD_MOTOR_RESERVE, _CMD_STRIDE, "<u4").copy(),
+        reserve=np.ndarray((4,), "<u4", payload, _CMD_RESERVE).copy(),
+        crc=int(np.ndarray((1,), "<u4", payload, _CMD_CRC)[0]),
+    )
+
+
+@dataclass
+class LowStateView:
+    """A decoded ``LowState_`` payload: the parts the bridge uses, and its CRC check."""
+
+    mode_machine: int
+    tick: int
+    q: np.ndarray
+    dq: np.ndarray
+    tau_est: np.ndarray
+    quaternion: np.ndarray
+    gyroscope: np.ndarray
+    accelerometer: np.ndarray
+    crc: int
+    crc_ok: bool
+
+    def to_state(self, seq: int, hands: np.ndarray, flags: int = 0) -> StateMsg:
+        """Our state message (see :func:`lowstate_to_state`, the object version)."""
+        idx = list(MOTOR_INDEX)
+        return StateMsg(
+            seq=seq,
+            flags=flags,
+            q=self.q[idx],
+            dq=self.dq[idx],
+            tau_est=self.tau_est[idx],
+            imu_quat=self.quaternion.copy(),
+            gyro=self.gyroscope.copy(),
+            accel=self.accelerometer.copy(),
+            hand_state=np.asarray(hands, dtype=np.float64).copy(),
+        )
+
+
+def encode_lowstate(state: StateMsg, tick: int, mode_machine: int, mode_pr: int = MODE_PR) -> bytes:
+    """The serialised ``LowState_`` of :func:`build_lowstate`, CRC filled in (the DDS sim robot's)."""
+    rec = np.zeros((), dtype=LOWSTATE_DTYPE)
+    rec["mode_pr"], rec["mode_machine"], rec["tick"] = mode_pr, mode_machine, tick
+    imu = rec["imu_state"]
+    imu["quaternion"], imu["gyroscope"], imu["accelerometer"] = state.imu_quat, state.gyro, state.accel
+    ms = rec["motor_state"]
+    idx = list(MOTOR_INDEX)
+    ms["mode"][idx] = MOTOR_MODE_ENABLE
+    ms["q"][idx], ms["dq"][idx], ms["tau_est"][idx] = state.q, state.dq, state.tau_est
+    buf = bytearray(LOWSTATE_CDR_SIZE)
+    buf[:_H] = CDR_HEADER
+    o = {k: _H + v for k, v in _ST_OFFSETS.items()}
+    buf[o["mode_pr"]], buf[o["mode_machine"]] = mode_pr, mode_machine
+    np.ndarray((1,), "<u4", buf, o["tick"])[0] = tick
+    for name in ("quaternion", "gyroscope", "accelerometer"):
+        np.ndarray((len(imu[name]),), "<f4", buf, o[name])[:] = imu[name]
+    for k in range(MOTOR_SLOTS):
+        buf[_ST_MODE[k]] = int(ms["mode"][k])
+    for name, offset in _ST_FLOAT.items():
+        _strided(buf, offset, _STATE_STRIDE, "<f4")[:] = ms[name]
+    np.ndarray((1,), "<u4", buf, o["crc"])[0] = struct_crc(rec)
+    return bytes(buf)
+
+
+def decode_lowstate(payload: bytes, check_crc: bool = True) -> LowStateView:
+    """Parse a serialised ``LowState_`` (and check its CRC when ``check_crc``).
+
+    Raises:
+        ValueError: Not a little-endian XCDR1 ``LowState_`` of the right size.
+    """
+    if len(payload) != LOWSTATE_CDR_SIZE or payload[:_H] != CDR_HEADER:
+        raise ValueError(f"not a LowState_ sample ({len(payload)} bytes, header {payload[:_H].hex()})")
+    o = {k: _H + v for k, v in _ST_OFFSETS.items()}
+    u4 = lambda off, n=1: np.ndarray((n,), "<u4", payload, off)  # noqa: E731
+    f4 = lambda off, n: np.ndarray((n,), "<f4", payload, off).astype(np.float64)  # noqa: E731
+    floats = {
+        name: _strided(payload, off, _STATE_STRIDE, "<f4").astype(np.float64)
+        for name, off in _ST_FLOAT.items()
+    }
+    crc = int(u4(o["crc"])[0])
+    ok = True
+    if check_crc:
+        rec = np.zeros((), dtype=LOWSTATE_DTYPE)
+        rec["version"], rec["mode_pr"], rec["mode_machine"] = (
+            u4(o["version"], 2),
+            payload[o["mode_pr"]],
+            payload[o["mode_machine"]],
+        )
+        rec["tick"] = u4(o["tick"])[0]
+        imu = rec["imu_state"]
+        for name, n in (("quaternion", 4), ("gyroscope", 3), ("accelerometer", 3), ("rpy", 3)):
+            imu[name] = np.ndarray((n,), "<f4", payload, o[name])
+        imu["temperature"] = np.ndarray((1,), "<i2", payload, o["imu_temperature"])[0]
+        ms = rec["motor_state"]
+        ms["mode"] = np.frombuffer(payload, np.uint8)[_ST_MODE]
+        for name, off in _ST_FLOAT.items():
+            ms[name] = _strided(payload, off, _STATE_STRIDE, "<f4")
+        for name, dtype, n in (("temperature", "<i2", 2), ("vol", "<f4", 1), ("sensor", "<u4", 2)):
+            view = np.ndarray(
+                (MOTOR_SLOTS, n),
+                dtype,
+                payload,
+                _H + _ST_MOTOR[name],
+                (_STATE_STRIDE, np.dtype(dtype).itemsize),
+            )
+            ms[name] = view if n > 1 else view[:, 0]
+        ms["motorstate"] = _strided(payload, _H + _ST_MOTOR["motorstate"], _STATE_STRIDE, "<u4")
+        ms["reserve"] = np.ndarray(
+            (MOTOR_SLOTS, 4), "<u4", payload, _H + _ST_MOTOR["reserve"], (_STATE_STRIDE, 4)
+        )
+        rec["wireless_remote"] = np.frombuffer(payload, np.uint8, 40, o["wireless_remote"])
+        rec["reserve"] = u4(o["reserve"], 4)
+        ok = struct_crc(rec) == crc
+    return LowStateView(
+        mode_machine=payload[o["mode_machine"]],
+        tick=int(u4(o["tick"])[0]),
+        q=floats["q"],
+        dq=floats["dq"],
+        tau_est=floats["tau_est"],
+        quaternion=f4(o["quaternion"], 4),
+        gyroscope=f4(o["gyroscope"], 3),
+        accelerometer=f4(o["accelerometer"], 3),
+        crc=crc,
+        crc_ok=ok,
+    )

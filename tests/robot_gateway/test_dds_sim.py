@@ -6,6 +6,7 @@ import struct
 import time
 
 import numpy as np
+import pytest
 from unitree_dds_wrapper.idl.unitree_go.msg.dds_ import MotorCmds_, MotorStates_
 from unitree_dds_wrapper.idl.unitree_hg.msg.dds_ import LowCmd_, LowState_
 from unitree_dds_wrapper.utils.crc import crc32 as wrapper_crc32
@@ -151,3 +152,51 @@ def test_bad_crc_and_wrong_model_never_reach_the_motors(dds_sim, dds_domain: int
         time.sleep(0.01)
     assert robot.commands_applied > 0 and robot.sim.q[knee] - q0 >= 0.4
     link.close()
+
+
+def test_raw_cdr_codec_is_the_types_own_serialisation() -> None:
+    rng = np.random.default_rng(5)
+    t = um.MotorTargets(
+        mode=rng.integers(0, 2, 35).astype(np.uint8),
+        q=rng.normal(size=35),
+        dq=rng.normal(size=35),
+        tau=rng.normal(size=35),
+        kp=rng.uniform(0, 100, 35),
+        kd=rng.uniform(0, 5, 35),
+    )
+    raw = um.encode_lowcmd(t, 5, reserve=(9, 8, 7, 6))
+    obj = um.build_lowcmd(t, 5, reserve=(9, 8, 7, 6))
+    assert raw == obj.serialize() and LowCmd_.deserialize(raw) == obj
+    view = um.decode_lowcmd(obj.serialize())
+    assert (
+        view.crc_ok
+        and view.crc == obj.crc
+        and view.mode_machine == 5
+        and view.reserve.tolist() == [9, 8, 7, 6]
+    )
+    np.testing.assert_allclose(view.targets.kp, t.kp, rtol=1e-6)
+    assert (view.targets.mode == t.mode).all()
+    obj.motor_cmd[20].kd += 0.5  # tampered after the CRC was computed
+    assert not um.decode_lowcmd(obj.serialize()).crc_ok
+    state = StateMsg(
+        q=rng.normal(size=29),
+        dq=rng.normal(size=29),
+        tau_est=rng.normal(size=29),
+        imu_quat=np.array([0.9, 0.1, -0.2, 0.3]),
+        gyro=np.array([0.1, 0.2, 0.3]),
+        accel=np.array([0.0, 0.1, 9.8]),
+    )
+    raw_state = um.encode_lowstate(state, tick=123, mode_machine=5)
+    obj_state = um.build_lowstate(state, tick=123, mode_machine=5)
+    assert raw_state == obj_state.serialize()
+    obj_state.wireless_remote = bytes(range(40))  # fields we never write still count in the CRC
+    obj_state.crc = um.lowstate_crc(obj_state)
+    sview = um.decode_lowstate(obj_state.serialize())
+    assert sview.crc_ok and sview.tick == 123 and sview.mode_machine == 5
+    back = sview.to_state(seq=4, hands=np.array([0.5, 0.0]))
+    np.testing.assert_allclose(back.q, state.q, atol=1e-6)
+    np.testing.assert_allclose(back.accel, state.accel, atol=1e-6)
+    obj_state.motor_state[28].tau_est += 1.0
+    assert not um.decode_lowstate(obj_state.serialize()).crc_ok
+    with pytest.raises(ValueError, match="not a LowCmd_"):
+        um.decode_lowcmd(raw[:-4])
