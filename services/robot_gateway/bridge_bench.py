@@ -67,6 +67,15 @@ def _gateway_run(settings: GatewaySettings, policy: Path, duration_s: float) -> 
         }
 
 
+def _cpu_pct(proc: subprocess.Popen[bytes]) -> float:
+    """Average CPU use of a child over its life so far, % of one core (psutil)."""
+    import psutil
+
+    p = psutil.Process(proc.pid)
+    times = p.cpu_times()
+    return 100.0 * (times.user + times.system) / max(time.time() - p.create_time(), 1e-9)
+
+
 def _stop(procs: list[subprocess.Popen[bytes]], timeout_s: float) -> None:
     for proc in procs:
         try:
@@ -94,8 +103,10 @@ def _zenoh_chain(tmp: Path, policy: Path, duration_s: float, physics_hz: float) 
         stats_window=round(duration_s * 60),
         home=tmp,
     )
+    cpu: dict[str, float] = {}
     try:
         gw = _gateway_run(settings, policy, duration_s)
+        cpu["sim"] = _cpu_pct(sim)
     finally:
         sim.terminate()
         _stop([sim], 30.0)
@@ -108,6 +119,7 @@ def _zenoh_chain(tmp: Path, policy: Path, duration_s: float, physics_hz: float) 
         "dropped": int(gw["states_missed"] + robot["commands_missed"]),
         "gateway": gw,
         "robot": robot,
+        "cpu": cpu,
     }
 
 
@@ -141,8 +153,10 @@ def _bridge_chain(
         stats_window=round(duration_s * 60),
         home=tmp,
     )
+    cpu: dict[str, float] = {}
     try:
         gw = _gateway_run(settings, policy, duration_s)
+        cpu = {"sim": _cpu_pct(sim), "bridge": _cpu_pct(bridge)}
     finally:
         for proc in (bridge, sim):
             proc.terminate()
@@ -160,6 +174,7 @@ def _bridge_chain(
         "gateway": gw,
         "robot": robot,
         "bridge": br,
+        "cpu": cpu,
     }
 
 
@@ -194,6 +209,8 @@ def run_bridge_benchmark(
         {f"zenoh_{k}": round(float(zenoh[k]), 4) if "ms" in k or "hz" in k else zenoh[k] for k in keys}
     )
     result["lowcmd_rate_hz"] = round(float(bridge["lowcmd_rate_hz"]), 3)
+    result["bridge_cpu_pct"] = round(bridge["cpu"].get("bridge", 0.0), 1)
+    result["load_avg"] = [round(load0, 2), round(load1, 2)]
     report = [
         f"bridge benchmark: {duration_s:g} s of policy control per chain, physics/state {physics_hz:g} Hz"
     ]
@@ -202,7 +219,8 @@ def run_bridge_benchmark(
         report.append(
             f"  {name}: latency p50 {chain['latency_p50_ms']:.3f} p99 {chain['latency_p99_ms']:.3f} ms, "
             f"{chain['rate_hz']:.2f} Hz, crc errors {chain['crc_errors']}, dropped {chain['dropped']}, "
-            f"gateway overruns {gw['overruns']}, final mode {gw['mode']}"
+            f"gateway overruns {gw['overruns']}, final mode {gw['mode']}; CPU (% of a core) "
+            + ", ".join(f"{k} {v:.0f}" for k, v in chain["cpu"].items())
         )
         if gw["mode"] != "running":
             report.append(f"  WARNING: the gateway left running: {gw['events']}")
