@@ -140,6 +140,8 @@ class UnitreeBridge:
         self.link = link or DdsLink(settings.dds_domain, settings.dds_interface)
         self.ready = False
         """The robot's model was checked; states flow and commands are published."""
+        self.model_fault = False
+        """The robot reported another ``mode_machine`` after the start: damping until restarted."""
         self.mode_machine_seen: int | None = None
         self.lowstates = 0
         self.state_crc_errors = 0
@@ -210,10 +212,11 @@ class UnitreeBridge:
         self.mode_machine_seen = int(msg.mode_machine)
         if msg.mode_machine != self.settings.mode_machine:
             self.mode_machine_errors += 1
-            if self.ready:  # the model changed under us: stop commanding
-                logger.error("robot now reports mode_machine %d: damping", msg.mode_machine)
+            if self.ready and not self.model_fault:  # the model changed under us: damping for good
+                logger.error("robot now reports mode_machine %d: damping until restarted", msg.mode_machine)
                 with self._lock:
-                    self._estopped = True
+                    self.model_fault = True
+                    self._send(time.monotonic_ns())
             return
         tick = int(msg.tick)
         if self._last_tick is not None and tick > self._last_tick + 1:
@@ -285,7 +288,7 @@ class UnitreeBridge:
             cmd = self._cmd
             fresh = cmd is not None and now_ns - cmd[1] <= s.deadline_ns
             reserve = (0, 0, 0, 0)
-            if fresh and not self._estopped:
+            if fresh and not self._estopped and not self.model_fault:
                 assert cmd is not None
                 targets = um.command_targets(cmd[0], s.lock_waist)
                 damping = bool(cmd[0].flags & CMD_FLAG_DAMPING)
@@ -293,7 +296,7 @@ class UnitreeBridge:
                     seq, tick = self._seq_tick[cmd[0].state_seq % _RING]
                     reserve = (int(tick) if seq == cmd[0].state_seq else 0, cmd[0].seq, 0, 0)
             else:
-                if cmd is not None and not self._damping and not self._estopped:
+                if cmd is not None and not self._damping and not self._estopped and not self.model_fault:
                     self.deadline_trips += 1
                     age = (now_ns - cmd[1]) / 1e6
                     logger.warning("no gateway command for %.1f ms: damping", age)
@@ -394,6 +397,7 @@ class UnitreeBridge:
             "state_crc_errors": self.state_crc_errors,
             "state_decode_errors": self.state_decode_errors,
             "mode_machine_errors": self.mode_machine_errors,
+            "model_fault": self.model_fault,
             "tick_gaps": self.tick_gaps,
             "states_forwarded": self.states_forwarded,
             "commands_accepted": self.commands_accepted,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import dataclasses
 import importlib.util
 import json
 import os
@@ -87,6 +88,29 @@ def test_bridge_refuses_another_model(dds_sim, bridge, observer) -> None:  # noq
     assert exc.value.field == "mode_machine" and "reports 6, configured 5" in exc.value.reason
     time.sleep(0.2)
     assert not b.ready and b.lowcmds_sent == 0 and b.states_forwarded == 0 and observer.samples == []
+
+
+def test_a_model_change_while_running_damps_for_good(
+    dds_sim,  # noqa: F811
+    bridge,  # noqa: F811
+    test_gateway,  # noqa: F811
+    observer,  # noqa: F811
+) -> None:
+    robot = dds_sim()
+    b = bridge()
+    gw = test_gateway()
+    b.start()
+    wait_for(lambda: len(gw.states) > 5, 20.0, "states")
+    gw.stream(0.3)
+    assert not is_damping(observer.samples[-1][1])
+    robot.config = dataclasses.replace(robot.config, mode_machine=6)  # the robot now reports another model
+    wait_for(lambda: b.model_fault, 5.0, "the model fault")
+    t0 = time.monotonic()
+    gw.stream(0.4)  # position commands keep coming (and so would a damping acknowledgement)
+    gw.send(gw.command(flags=CMD_FLAG_DAMPING, kp=np.zeros(29), kd=np.full(29, 8.0)))
+    gw.stream(0.2)
+    assert all(is_damping(m) for t, m in list(observer.samples) if t > t0)
+    assert b.stats()["model_fault"] and b.mode_machine_errors > 0
 
 
 def test_bridge_damps_within_three_periods_when_the_gateway_stops(
