@@ -80,6 +80,7 @@ __all__ = [
     "KeypointName",
     "ModelInfo",
     "ModelList",
+    "PageInfo",
     "PriorTrainRequest",
     "PriorTrainStatus",
     "ReturnField",
@@ -93,6 +94,8 @@ __all__ = [
     "TrajectoryArrays",
     "TrajectoryPage",
     "batch_item_trajectory",
+    "decode_page_npz",
+    "encode_page_npz",
     "num_frames_of",
 ]
 
@@ -534,6 +537,106 @@ def batch_item_trajectory(item: dict[str, Any], where: str) -> RobotTrajectory:
         )
     except (KeyError, TypeError, AttributeError) as exc:
         raise InvalidInput(where, f"malformed batch item ({type(exc).__name__}: {exc})") from None
+
+
+class PageInfo(BaseModel):
+    """The paging fields of a :class:`TrajectoryPage` (the ``page`` entry of an npz page)."""
+
+    batch: str
+    offset: int = Field(ge=0)
+    limit: int = Field(ge=1)
+    total: int = Field(ge=0)
+    next_offset: int | None = Field(default=None, ge=0)
+
+
+def encode_page_npz(page: PageInfo, rows: list[tuple[int, RobotTrajectory]]) -> bytes:
+    """A ``/v1/batches/{id}/trajectories`` page as one npz (:data:`PAGE_NPZ_SCHEMA`, module doc).
+
+    Args:
+        page: Its paging fields.
+        rows: ``(index, trajectory)`` pairs, one clip length; each trajectory's task instance in
+            ``meta["task"]`` and its filter verdicts in ``meta["filters"]``.
+    """
+    import io
+    import json
+
+    ts = [t for _, t in rows]
+    T = ts[0].num_frames if ts else 0
+    J = len(JOINT_NAMES)
+    items = [
+        {"index": i, "instance": t.meta.get("task", {}), "filters": t.meta.get("filters", [])}
+        for i, t in rows
+    ]
+    arrays = {
+        "schema": np.array(PAGE_NPZ_SCHEMA),
+        "fps": np.array(FEATURE_FPS),
+        "joint_names": np.array(JOINT_NAMES),
+        "index": np.array([i for i, _ in rows], dtype=np.int64),
+        "root_pos": np.stack([t.root_pos for t in ts]) if ts else np.zeros((0, T, 3)),
+        "root_quat": np.stack([t.root_quat for t in ts]) if ts else np.zeros((0, T, 4)),
+        "joint_pos": np.stack([t.joint_pos for t in ts]) if ts else np.zeros((0, T, J)),
+        "hand_state": np.stack([t.hand_state if t.hand_state is not None else np.zeros((T, 2)) for t in ts])
+        if ts
+        else np.zeros((0, T, 2)),
+        "items": np.array(json.dumps(items)),
+        "page": np.array(page.model_dump_json()),
+    }
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)  # type: ignore[arg-type]
+    return buf.getvalue()
+
+
+def decode_page_npz(data: bytes, where: str = "page") -> tuple[PageInfo, list[RobotTrajectory]]:
+    """The inverse of :func:`encode_page_npz` (no pickle: ``allow_pickle=False``).
+
+    Returns:
+        ``(page, trajectories)``; each trajectory carries ``meta["task"]`` and ``meta["filters"]``
+        and ``source`` "prior batch item <index>".
+
+    Raises:
+        InvalidInput: not such a page (``where`` names it), or a malformed entry.
+    """
+    import io
+    import json
+    import zipfile
+
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            if str(z["schema"]) != PAGE_NPZ_SCHEMA:
+                raise InvalidInput(where, f"not a {PAGE_NPZ_SCHEMA} page (schema {str(z['schema'])!r})")
+            page = PageInfo.model_validate_json(str(z["page"]))
+            items = json.loads(str(z["items"]))
+            fps, names = float(z["fps"]), tuple(str(n) for n in z["joint_names"])
+            arrays = {
+                k: np.asarray(z[k], dtype=np.float64)
+                for k in ("root_pos", "root_quat", "joint_pos", "hand_state")
+            }
+    except InvalidInput:
+        raise
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        raise InvalidInput(where, f"malformed npz page ({type(exc).__name__}: {exc})") from None
+    if len(items) != len(arrays["root_pos"]):
+        raise InvalidInput(where, f"{len(items)} items for {len(arrays['root_pos'])} trajectories")
+    out = []
+    for k, item in enumerate(items):
+        try:
+            out.append(
+                RobotTrajectory(
+                    fps=fps,
+                    joint_names=names,
+                    root_pos=arrays["root_pos"][k],
+                    root_quat=arrays["root_quat"][k],
+                    joint_pos=arrays["joint_pos"][k],
+                    hand_state=arrays["hand_state"][k],
+                    source=f"prior batch item {item['index']}",
+                    meta={"task": item.get("instance"), "filters": item.get("filters", [])},
+                )
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InvalidInput(
+                f"{where}.items.{k}", f"malformed batch item ({type(exc).__name__}: {exc})"
+            ) from None
+    return page, out
 
 
 class PriorTrainRequest(BaseModel):

@@ -1,16 +1,15 @@
 """Pull a finished reference batch from the prior server over HTTP, cached by batch id.
 
-The prior server's contract (``protos/api_prior.py`` on the prior-server branch)::
+The prior server's contract (``protos/api_prior.py``)::
 
-    GET {prior_url}/v1/batches/{id}/trajectories?offset=O&limit=L  ->  TrajectoryPage
-        {"batch", "offset", "limit", "total", "next_offset": int | null,
-         "items": [{"index", "trajectory": {fps, joint_names, root_pos, root_quat, joint_pos,
-                                            hand_state?, text}, "instance": {...}, "filters": [...]}]}
+    GET {prior_url}/v1/batches/{id}/trajectories?offset=O&limit=L
+        Accept: application/x-npz  ->  one npz page (PAGE_NPZ_SCHEMA), read by
+                                       protos.api_prior.decode_page_npz into PageInfo + trajectories
 
-Each item is written as a RobotTrajectory file ``$DREAMCTL_HOME/batches/<id>/NNNNNN.npz`` with
-its task instance in ``meta["task"]`` (what the trainer's tasks place their scenes from), then a
-``COMPLETE`` marker; a complete cache is reused. Kept small and isolated on purpose: this is the
-only module that knows the prior's wire format.
+Arrays travel as arrays (npz, no JSON lists of floats, no pickle). Each trajectory is written as
+a RobotTrajectory file ``$DREAMCTL_HOME/batches/<id>/NNNNNN.npz`` with its task instance in
+``meta["task"]`` (what the trainer's tasks place their scenes from), then a ``COMPLETE`` marker;
+a complete cache is reused. This is the only trainer module that talks to the prior.
 """
 
 from __future__ import annotations
@@ -20,11 +19,14 @@ from pathlib import Path
 
 import httpx
 
-from protos.api_prior import batch_item_trajectory as trajectory_of_item
+from protos.api_prior import NPZ_MEDIA_TYPE, batch_item_trajectory, decode_page_npz
 from protos.errors import InvalidInput
 from services.common.artifacts import validate_artifact_id
 
 __all__ = ["PAGE_LIMIT", "fetch_batch", "trajectory_of_item"]
+
+trajectory_of_item = batch_item_trajectory
+"""A JSON page item as a RobotTrajectory (``protos.api_prior.batch_item_trajectory``)."""
 
 logger = logging.getLogger(__name__)
 
@@ -50,7 +52,9 @@ def fetch_batch(prior_url: str, batch_id: str, cache_root: Path, timeout_s: floa
         for _ in range(MAX_PAGES):
             try:
                 resp = client.get(
-                    f"/v1/batches/{batch_id}/trajectories", params={"offset": offset, "limit": PAGE_LIMIT}
+                    f"/v1/batches/{batch_id}/trajectories",
+                    params={"offset": offset, "limit": PAGE_LIMIT},
+                    headers={"Accept": NPZ_MEDIA_TYPE},
                 )
             except httpx.HTTPError as exc:
                 raise InvalidInput("batch_id", f"prior server {prior_url} unreachable: {exc}") from None
@@ -61,19 +65,18 @@ def fetch_batch(prior_url: str, batch_id: str, cache_root: Path, timeout_s: floa
                     "batch_id",
                     f"prior server answered {resp.status_code} for batch {batch_id}: {resp.text[:300]}",
                 )
-            page = resp.json()
-            items = page.get("items") if isinstance(page, dict) else None
-            if not isinstance(items, list):
+            page, trajectories = decode_page_npz(resp.content, f"batch_id.pages.{offset}")
+            if page.batch != batch_id or page.offset != offset:
                 raise InvalidInput(
-                    "batch_id", f"page at offset {offset} of batch {batch_id} has no items list"
+                    "batch_id",
+                    f"asked for batch {batch_id} at offset {offset}, got {page.batch} at {page.offset}",
                 )
-            for item in items:
-                trajectory_of_item(item, f"batch_id.items.{count}").save(out / f"{count:06d}.npz")
+            for traj in trajectories:
+                traj.save(out / f"{count:06d}.npz")
                 count += 1
-            nxt = page.get("next_offset")
-            if nxt is None:
+            if page.next_offset is None:
                 break
-            offset = int(nxt)
+            offset = page.next_offset
     if count == 0:
         raise InvalidInput("batch_id", f"batch {batch_id} holds no trajectories")
     (out / "COMPLETE").write_text(f"{count}\n")

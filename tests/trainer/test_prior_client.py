@@ -13,6 +13,7 @@ from urllib.parse import parse_qs, urlparse
 import numpy as np
 import pytest
 
+from protos.api_prior import NPZ_MEDIA_TYPE, PageInfo, encode_page_npz
 from protos.errors import InvalidInput
 from protos.trajectory import RobotTrajectory
 from services.trainer.prior_client import fetch_batch
@@ -27,6 +28,12 @@ INSTANCE: dict[str, Any] = {
 }
 
 
+def replace_meta(t: RobotTrajectory, meta: dict[str, Any]) -> RobotTrajectory:
+    return RobotTrajectory(
+        fps=t.fps, root_pos=t.root_pos, root_quat=t.root_quat, joint_pos=t.joint_pos, text=t.text, meta=meta
+    )
+
+
 @pytest.fixture
 def server(reference_dir: Path) -> Iterator[tuple[str, list[str]]]:
     clips = [RobotTrajectory.load(p) for p in sorted(reference_dir.glob("*.npz"))]
@@ -36,31 +43,29 @@ def server(reference_dir: Path) -> Iterator[tuple[str, list[str]]]:
         def do_GET(self) -> None:
             url = urlparse(self.path)
             seen.append(self.path)
+            if url.path == "/v1/batches/bad/trajectories":
+                self._raw(200, b"not an npz", NPZ_MEDIA_TYPE)
+                return
             if url.path != "/v1/batches/b1/trajectories":
                 self._send(404, {"error": {"status": 404, "code": "not_found", "message": "no batch"}})
                 return
             query = parse_qs(url.query)
             offset, limit = int(query["offset"][0]), int(query["limit"][0])
-            items = [
-                {
-                    "index": i,
-                    "trajectory": {
-                        "fps": t.fps,
-                        "joint_names": list(t.joint_names),
-                        "root_pos": t.root_pos.tolist(),
-                        "root_quat": t.root_quat.tolist(),
-                        "joint_pos": t.joint_pos.tolist(),
-                        "hand_state": None,
-                        "text": t.text,
-                    },
-                    "instance": INSTANCE,
-                    "filters": [{"name": "root_height", "passed": True, "value": 0.7, "threshold": 0.5}],
-                }
-                for i, t in enumerate(clips)
+            filters = [{"name": "root_height", "passed": True, "value": 0.7, "threshold": 0.5}]
+            rows = [
+                (i, replace_meta(t, {"task": INSTANCE, "filters": filters})) for i, t in enumerate(clips)
             ][offset : offset + 1]  # one per page, whatever the limit: the client must follow next_offset
             nxt = offset + 1 if offset + 1 < len(clips) else None
-            body = {"batch": "b1", "offset": offset, "limit": limit, "total": len(clips), "next_offset": nxt}
-            self._send(200, body | {"items": items})
+            page = PageInfo(batch="b1", offset=offset, limit=limit, total=len(clips), next_offset=nxt)
+            assert self.headers["Accept"] == NPZ_MEDIA_TYPE  # arrays travel as npz, not JSON lists
+            self._raw(200, encode_page_npz(page, rows), NPZ_MEDIA_TYPE)
+
+        def _raw(self, status: int, data: bytes, media: str) -> None:
+            self.send_response(status)
+            self.send_header("Content-Type", media)
+            self.send_header("Content-Length", str(len(data)))
+            self.end_headers()
+            self.wfile.write(data)
 
         def _send(self, status: int, obj: object) -> None:
             data = json.dumps(obj).encode()
@@ -102,3 +107,6 @@ def test_unknown_batch_and_unreachable_server(server: tuple[str, list[str]], tmp
         fetch_batch("http://127.0.0.1:9", "b1", tmp_path / "x", timeout_s=2.0)
     with pytest.raises(InvalidInput):
         fetch_batch(url, "../etc", tmp_path)
+    with pytest.raises(InvalidInput, match="malformed npz page") as err:
+        fetch_batch(url, "bad", tmp_path)
+    assert err.value.field == "batch_id.pages.0"
