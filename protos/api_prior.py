@@ -118,18 +118,18 @@ MAX_DRAWS_PER_REQUEST = 64
 """Most samples one synchronous request may draw when it replaces rejected ones (``max_draws``)."""
 DEFAULT_SAMPLE_FILTERS: tuple[str, ...] = ("grounded", "joint_limits")
 """Filters every free sampling request runs unless ``default_filters`` is false: the robot stands
-on the floor and stays inside its joint limits (issue 15; ``services.prior.filters``)."""
+on the floor and stays inside its joint limits (issue 15; ``services.prior.filters.registry``)."""
 MAX_LOSS_POINTS = 200
 """Most ``[step, loss]`` points in a training status (the curve is subsampled to fit a report plot)."""
 
 KeypointName = Literal[FEATURE_KEYPOINT_NAMES]  # type: ignore[valid-type]
 """One of the 22 feature keypoints (``protos.embodiment.FEATURE_KEYPOINT_NAMES``)."""
 GuidanceName = Literal["fast", "omnicontrol"]
-"""Guidance presets (``services.prior.guidance.PRESETS``; a test keeps the two in step)."""
+"""Guidance presets (``services.prior.sampling.guidance.PRESETS``; a test keeps the two in step)."""
 ReturnField = Literal["trajectory", "keypoints", "features"]
 """What a sample answer carries besides its errors and verdicts."""
 TrainPresetName = Literal["demo", "paper", "tiny"]
-"""Training presets (``services.prior.train.TRAIN_PRESETS``; a test keeps the two in step)."""
+"""Training presets (``services.prior.training.loop.TRAIN_PRESETS``; a test keeps the two in step)."""
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Xyz = tuple[Finite, Finite, Finite]
@@ -292,7 +292,7 @@ class ConstraintError(BaseModel):
 
 
 class FilterResult(BaseModel):
-    """One filter's verdict (``services.prior.filters.FilterVerdict``)."""
+    """One filter's verdict (``services.prior.filters.registry.FilterVerdict``)."""
 
     name: str
     passed: bool

@@ -1,7 +1,7 @@
 """HTTP schema of the robot description the prior server's page draws (``GET /v1/robot``).
 
 The G1 as a kinematic tree with visual meshes, read from MuJoCo's compiled Menagerie ``g1.xml``
-(``services.prior.robot_model``). Frames follow MuJoCo: z up, metres, quaternions w, x, y, z. A
+(``services.prior.api.robot_model``). Frames follow MuJoCo: z up, metres, quaternions w, x, y, z. A
 body's pose in its parent's frame at zero joint angles is ``(pos, quat)``; each hinge joint then
 rotates the body about ``axis`` (body frame) through the point ``pos`` (body frame) by the angle
 ``joint_pos[index]`` of a trajectory (``JOINT_NAMES`` order). The ``free`` body (the pelvis) is

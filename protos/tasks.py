@@ -371,7 +371,7 @@ class HandSchedule(BaseModel):
 
 
 class FilterSpec(BaseModel):
-    """A filter asked for by name with parameters (``services.prior.filters.FILTERS``)."""
+    """A filter asked for by name with parameters (``services.prior.filters.registry.FILTERS``)."""
 
     model_config = _FROZEN
 

@@ -11,7 +11,7 @@ PY="${PYTHON:-.venv/bin/python}"
 OUT=.gpu_wheels
 BUDGET_MB=56  # of the 64 MiB: the repository's tracked files are ~3 MB; keep the rest spare
 NAMES=(
-  # the prior's bench (services.prior.bench_device)
+  # the prior's bench (services.prior.evaluation.bench_device)
   pydantic pydantic_core annotated-types typing-inspection pydantic-settings python-dotenv
   safetensors tqdm typing_extensions
   # MuJoCo, MJX and rsl-rl for the trainer's backends (services.trainer)

@@ -46,6 +46,6 @@ run() {  # run LIMIT_S CMD...: a figure that fails or times out prints an error 
     status=1
   fi
 }
-run 200 "$PY" -m services.prior.bench_device --device auto ${PRIOR_BENCH_ARGS:-}
-run 200 "$PY" -m services.prior.bench_device --device auto --mixed-precision ${PRIOR_BENCH_ARGS:-}
+run 200 "$PY" -m services.prior.evaluation.bench_device --device auto ${PRIOR_BENCH_ARGS:-}
+run 200 "$PY" -m services.prior.evaluation.bench_device --device auto --mixed-precision ${PRIOR_BENCH_ARGS:-}
 exit $status

@@ -2,12 +2,12 @@
 
 Text (default)::
 
-    2026-01-01T12:00:00.123Z INFO  prior services.prior.app: sampled 8 clips in 2.1 s
+    2026-01-01T12:00:00.123Z INFO  prior services.prior.api.app: sampled 8 clips in 2.1 s
 
 JSON (``DREAMCTL_LOG_JSON=1``), one object per line, with any ``extra=`` fields merged in::
 
     {"ts": "2026-01-01T12:00:00.123Z", "level": "INFO", "service": "prior",
-     "logger": "services.prior.app", "msg": "sampled 8 clips in 2.1 s", "job_id": "j-42"}
+     "logger": "services.prior.api.app", "msg": "sampled 8 clips in 2.1 s", "job_id": "j-42"}
 
 Call :func:`setup_logging` once at the entry point, then run uvicorn with ``log_config=None`` so
 its loggers propagate here.

@@ -30,7 +30,7 @@ class DemoConfig:
     task: str = "punch"
     """Trainer task and prior task template."""
     prior_preset: str = "demo"
-    """Prior training preset (``services.prior.train`` presets)."""
+    """Prior training preset (``services.prior.training.loop`` presets)."""
     prior_steps: int | None = None
     """Prior training steps (None: the preset's)."""
     batch_count: int = 10

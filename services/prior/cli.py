@@ -13,7 +13,7 @@ from protos.errors import InvalidInput
 
 if TYPE_CHECKING:  # pragma: no cover
     from protos.api_prior import SampleRequest
-    from services.prior.serving import BatchOutcome
+    from services.prior.sampling.serving import BatchOutcome
 
 __all__ = ["parse_constraint", "register"]
 
@@ -142,7 +142,7 @@ def _add_server(sub: argparse._SubParsersAction, ps: argparse._SubParsersAction)
     b.add_argument("--threads", type=int, help="torch threads of the server and the offline arm")
     b.add_argument("--port", type=int, default=0, help="server port (0: a free one)")
     b.set_defaults(func=_bench_server)
-    from services.prior.bench_device import add_arguments as device_bench_arguments
+    from services.prior.evaluation.bench_device import add_arguments as device_bench_arguments
 
     d = bench.add_parser("prior-device", help="prior training steps/s and fast-preset s/sample, GPU vs CPU")
     device_bench_arguments(d)
@@ -187,11 +187,11 @@ def _serve(args: argparse.Namespace) -> int:
     settings = _settings_with(
         args, checkpoints=args.checkpoint, torch_threads=args.threads, device=device, mixed_precision=amp
     )
-    return run_app("services.prior.app:create_app", args, settings=settings)
+    return run_app("services.prior.api.app:create_app", args, settings=settings)
 
 
 def _worker(args: argparse.Namespace) -> int:
-    from services.prior.worker import run_worker
+    from services.prior.batches.worker import run_worker
 
     device, amp = _device_of(args)
     settings = _settings_with(args, torch_threads=args.threads, device=device, mixed_precision=amp)
@@ -200,7 +200,7 @@ def _worker(args: argparse.Namespace) -> int:
 
 
 def _train_worker(args: argparse.Namespace) -> int:
-    from services.prior.train_worker import run_train_worker
+    from services.prior.training.worker import run_train_worker
 
     device, amp = _device_of(args)
     settings = _settings_with(args, torch_threads=args.threads, device=device, mixed_precision=amp)
@@ -209,13 +209,13 @@ def _train_worker(args: argparse.Namespace) -> int:
 
 
 def _bench_device(args: argparse.Namespace) -> int:
-    from services.prior.bench_device import run
+    from services.prior.evaluation.bench_device import run
 
     return run(args)
 
 
 def _bench_server(args: argparse.Namespace) -> int:
-    from services.prior.bench_server import BenchConfig, bench_prior_server
+    from services.prior.evaluation.bench_server import BenchConfig, bench_prior_server
 
     cfg = BenchConfig(
         checkpoint=args.checkpoint,
@@ -233,7 +233,7 @@ def _bench_server(args: argparse.Namespace) -> int:
 
 
 def _add_baseline(ps: argparse._SubParsersAction) -> None:
-    """Add ``prior baseline-calib`` (services.prior.baseline_calib, docs/prior.md)."""
+    """Add ``prior baseline-calib`` (services.prior.evaluation.calibration, docs/prior.md)."""
     b = ps.add_parser(
         "baseline-calib", help="prompt calibration with a human-space model vs the robot-space prior"
     )
@@ -288,7 +288,7 @@ def _parse_scales(text: str) -> tuple[float, ...]:
 def _baseline(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from services.prior.baseline_calib import CalibConfig
+    from services.prior.evaluation.calibration import CalibConfig
 
     cfg = CalibConfig(
         task=args.task,
@@ -312,9 +312,9 @@ def _baseline(args: argparse.Namespace) -> int:
         raise InvalidInput("--human-checkpoint", "give a human-space checkpoint, or --train-human")
     import torch
 
-    from services.prior import baseline_calib as bc
-    from services.prior.evaluator import load_windows
-    from services.prior.train import TRAIN_PRESETS
+    from services.prior.evaluation import calibration as bc
+    from services.prior.evaluation.evaluate import load_windows
+    from services.prior.training.loop import TRAIN_PRESETS
 
     torch.set_num_threads(args.threads)
     human_ck = args.human_checkpoint or args.out.with_name(args.out.stem + "_human")
@@ -372,8 +372,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 def _bench(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from services.prior.bench import bench_prior
-    from services.prior.guidance import PRESETS
+    from services.prior.evaluation.bench import bench_prior
+    from services.prior.sampling.guidance import PRESETS
 
     omni = replace(PRESETS["omnicontrol"], steps=args.omnicontrol_steps)
     bench_prior(
@@ -385,8 +385,8 @@ def _bench(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from services.prior.data import load_mixture
-    from services.prior.train import TRAIN_PRESETS, train
+    from services.prior.training.data import load_mixture
+    from services.prior.training.loop import TRAIN_PRESETS, train
 
     if args.preset not in TRAIN_PRESETS:
         raise InvalidInput("--preset", f"unknown preset {args.preset!r}; choose from {sorted(TRAIN_PRESETS)}")
@@ -427,7 +427,7 @@ def _sample_request(args: argparse.Namespace) -> SampleRequest:
 
     from protos.api_prior import MAX_LENGTH_S, MAX_SAMPLES_PER_REQUEST, ConstraintSpec, SampleRequest
     from protos.tasks import FilterSpec
-    from services.prior.guidance import PRESETS
+    from services.prior.sampling.guidance import PRESETS
 
     if args.preset not in PRESETS:
         raise InvalidInput("--preset", f"unknown preset {args.preset!r}; choose from {sorted(PRESETS)}")
@@ -476,8 +476,8 @@ def _sample(args: argparse.Namespace) -> int:
     """
     import numpy as np
 
-    from services.prior.pipeline import load_pipeline
-    from services.prior.serving import answer, merge_outcomes, next_round, prepare, run_batch
+    from services.prior.sampling.pipeline import load_pipeline
+    from services.prior.sampling.serving import answer, merge_outcomes, next_round, prepare, run_batch
 
     req = _sample_request(args)
     try:
@@ -548,7 +548,7 @@ def _sample(args: argparse.Namespace) -> int:
 
 
 def _add_eval(ps: argparse._SubParsersAction) -> None:
-    """Add ``prior eval`` and ``prior train-evaluator`` (services.prior.evaluator, docs/prior.md)."""
+    """Add ``prior eval`` and ``prior train-evaluator`` (``evaluation.evaluate``, docs/prior.md)."""
     e = ps.add_parser("eval", help="FID, R-precision, diversity, control and skating metrics of a checkpoint")
     e.add_argument("--checkpoint", type=Path, required=True, help="prior checkpoint directory")
     e.add_argument("--dataset", type=Path, required=True, help="robot-space dataset directory")
@@ -590,8 +590,8 @@ def _add_eval(ps: argparse._SubParsersAction) -> None:
 def _fit_evaluator(dataset: Path, split: str, out: Path, overrides: dict[str, object]) -> dict[str, object]:
     from dataclasses import replace
 
-    from services.prior.eval_model import EvaluatorTrainConfig, save_evaluator, train_evaluator
-    from services.prior.evaluator import load_windows
+    from services.prior.evaluation.embedding import EvaluatorTrainConfig, save_evaluator, train_evaluator
+    from services.prior.evaluation.evaluate import load_windows
 
     cfg = replace(EvaluatorTrainConfig(), **{k: v for k, v in overrides.items() if v is not None})
     ev, _ = train_evaluator(load_windows(dataset, split), cfg)
@@ -606,7 +606,7 @@ def _train_evaluator(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from services.prior.evaluator import EvalConfig, load_windows, report_markdown, run_eval
+    from services.prior.evaluation.evaluate import EvalConfig, load_windows, report_markdown, run_eval
 
     cfg = EvalConfig(
         num_samples=args.num_samples,

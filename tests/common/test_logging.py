@@ -24,11 +24,11 @@ def test_text_lines(monkeypatch: pytest.MonkeyPatch) -> None:
     stream = io.StringIO()
     setup_logging("debug", "prior", stream=stream)
     setup_logging("info", "prior", stream=stream)  # replaces, does not duplicate
-    logging.getLogger("services.prior.app").info("sampled %d clips", 8)
+    logging.getLogger("services.prior.api.app").info("sampled %d clips", 8)
     logging.getLogger("x").debug("hidden")
     lines = stream.getvalue().splitlines()
     assert len(lines) == 1
-    assert lines[0].endswith("Z INFO  prior services.prior.app: sampled 8 clips")
+    assert lines[0].endswith("Z INFO  prior services.prior.api.app: sampled 8 clips")
 
 
 def test_json_lines_from_env(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -11,8 +11,8 @@ import pytest
 from protos.motion import feature_statistics
 from protos.trajectory_formats import from_mjlab_npz
 from services.common.motion_features import encode_trajectory
-from services.prior.data import MotionClip
-from services.prior.train import TRAIN_PRESETS, train
+from services.prior.training.data import MotionClip
+from services.prior.training.loop import TRAIN_PRESETS, train
 
 
 @pytest.fixture(scope="session")

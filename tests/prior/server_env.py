@@ -14,8 +14,8 @@ from protos.human import TextSpan
 from protos.motion import feature_statistics
 from protos.robot_dataset import DATASET_SCHEMA
 from protos.trajectory import RobotTrajectory
+from services.prior.batches.worker import enable_jax_cache
 from services.prior.config import PriorSettings
-from services.prior.worker import enable_jax_cache
 
 JAX_TEST_CACHE = Path(
     os.environ.get("DREAMCTL_TEST_JAX_CACHE", Path.home() / ".cache" / "dreamctl-tests" / "jax")

@@ -22,8 +22,8 @@ from fastapi.testclient import TestClient
 from protos.api_prior import GuidanceName
 from protos.tasks import TASK_NAMES
 from services.common.kinematics.keypoints import frame_poses
-from services.prior.app import create_app
-from services.prior.guidance import PRESETS
+from services.prior.api.app import create_app
+from services.prior.sampling.guidance import PRESETS
 from tests.prior.server_env import settings_for
 
 TOKEN = "t" * 32

@@ -19,11 +19,11 @@ from protos.trajectory import RobotTrajectory
 from services.cli import main
 from services.common.kinematics.keypoints import feature_keypoint_poses
 from services.common.motion_features import encode_human_features, human_keypoint_rotations, smpl22_positions
-from services.prior import baseline_calib as bc
-from services.prior.data import MotionClip
-from services.prior.eval_model import EvaluatorTrainConfig, train_evaluator
-from services.prior.pipeline import load_pipeline
-from services.prior.train import TRAIN_PRESETS
+from services.prior.evaluation import calibration as bc
+from services.prior.evaluation.embedding import EvaluatorTrainConfig, train_evaluator
+from services.prior.sampling.pipeline import load_pipeline
+from services.prior.training.data import MotionClip
+from services.prior.training.loop import TRAIN_PRESETS
 from services.retarget.formats import FormatOptions, read_clips
 from services.retarget.processing import process_trajectory, slice_trajectory
 from services.retarget.shards import write_pack

@@ -27,9 +27,9 @@ from protos.jobs import JobStatus
 from protos.trajectory import RobotTrajectory
 from services.common.queue import Worker
 from services.common.redis_server import ensure_embedded, stop_embedded
-from services.prior.app import create_app
-from services.prior.batches import work_dir
-from services.prior.worker import BatchHandler
+from services.prior.api.app import create_app
+from services.prior.batches.jobs import work_dir
+from services.prior.batches.worker import BatchHandler
 from tests.prior.server_env import JAX_TEST_CACHE, settings_for
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -250,7 +250,7 @@ def test_batch_id_follows_the_request_the_model_and_the_template(monkeypatch: py
 
     from protos.api_prior import CreateBatchRequest
     from services.prior import tasks as task_registry
-    from services.prior.batches import batch_id
+    from services.prior.batches.jobs import batch_id
 
     req = CreateBatchRequest(task="punch", count=2, seed=0)
     first = batch_id(req, "m")

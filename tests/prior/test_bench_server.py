@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from services.cli import build_parser
-from services.prior.bench_server import BenchConfig, bench_prior_server
+from services.prior.evaluation.bench_server import BenchConfig, bench_prior_server
 
 
 def test_cli_registers_serve_worker_and_bench() -> None:

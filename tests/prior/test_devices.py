@@ -20,9 +20,9 @@ from protos.errors import InvalidInput
 from services.cli import main
 from services.common.devices import torch_device
 from services.prior.config import PriorSettings
-from services.prior.guidance import PRESETS
-from services.prior.pipeline import load_pipeline
-from services.prior.train import TRAIN_PRESETS, train
+from services.prior.sampling.guidance import PRESETS
+from services.prior.sampling.pipeline import load_pipeline
+from services.prior.training.loop import TRAIN_PRESETS, train
 
 NO_CUDA = not torch.cuda.is_available()
 
@@ -95,7 +95,7 @@ def test_checkpoint_round_trip_and_mixed_precision_on_cpu(
 def test_device_bench_prints_one_json_line_per_figure_with_the_cpu_beside_it(capsys) -> None:
     import json
 
-    from services.prior.bench_device import main as bench_main
+    from services.prior.evaluation.bench_device import main as bench_main
 
     assert bench_main(["--quick", "--device", "cpu"]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]

@@ -17,7 +17,7 @@ from protos import embodiment as emb
 from protos.errors import InvalidInput
 from protos.rotations import mat_to_quat_np, rot_z_np
 from protos.trajectory import RobotTrajectory
-from services.prior.dynamics import (
+from services.prior.filters.dynamics import (
     DynamicsParams,
     analyse,
     centre_of_pressure,
@@ -25,7 +25,7 @@ from services.prior.dynamics import (
     ground_wrench,
     polygon_signed_distance,
 )
-from services.prior.filters import FILTERS, Filter, FilterContext
+from services.prior.filters.registry import FILTERS, Filter, FilterContext
 
 FPS = 20.0
 G = 9.81

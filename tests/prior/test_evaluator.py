@@ -11,8 +11,7 @@ import scipy.linalg
 
 from protos import embodiment
 from services.cli import main
-from services.prior.data import MotionClip
-from services.prior.eval_model import (
+from services.prior.evaluation.embedding import (
     Evaluator,
     EvaluatorConfig,
     EvaluatorTrainConfig,
@@ -24,7 +23,7 @@ from services.prior.eval_model import (
     save_evaluator,
     train_evaluator,
 )
-from services.prior.evaluator import (
+from services.prior.evaluation.evaluate import (
     DEFAULT_FILTERS,
     SOLE_BELOW_ANKLE_M,
     EvalConfig,
@@ -35,6 +34,7 @@ from services.prior.evaluator import (
     on_robot,
     run_eval,
 )
+from services.prior.training.data import MotionClip
 
 SMALL = EvaluatorConfig(hidden_dim=32, embed_dim=32)
 
@@ -105,7 +105,7 @@ def test_filters_judge_the_robot_trajectory_with_the_one_registry() -> None:
     """The evaluator's filters are the prior registry's, run on the F_post trajectory."""
     from protos.trajectory import RobotTrajectory
     from services.common.kinematics.keypoints import feature_keypoint_poses
-    from services.prior.filters import FILTERS
+    from services.prior.filters.registry import FILTERS
 
     assert {f.name for f in DEFAULT_FILTERS} <= FILTERS.keys()
     g = embodiment.g1()

@@ -21,7 +21,7 @@ from protos.tasks import (
 )
 from protos.trajectory import RobotTrajectory
 from services.common.kinematics.keypoints import frame_poses
-from services.prior.filters import FILTERS, Filter, FilterContext, all_passed, run_filters
+from services.prior.filters.registry import FILTERS, Filter, FilterContext, all_passed, run_filters
 from services.prior.tasks import TASKS
 
 T = 40

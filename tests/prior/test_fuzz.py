@@ -23,7 +23,7 @@ from hypothesis.errors import Unsatisfiable
 from schemathesis.generation.modes import GenerationMode
 
 from services.common.redis_server import ensure_embedded, stop_embedded
-from services.prior.app import create_app
+from services.prior.api.app import create_app
 from tests.prior.server_env import settings_for
 
 MAX_EXAMPLES = 20

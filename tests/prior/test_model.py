@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from services.prior.model import PRESETS, ControlledMotionModel
+from services.prior.model.network import PRESETS, ControlledMotionModel
 
 
 def _inputs(B: int = 2, N: int = 12) -> dict[str, torch.Tensor]:

@@ -10,7 +10,7 @@ import pytest
 
 from protos.errors import InvalidInput
 from services.common.artifacts import ArtifactStore
-from services.prior.models import ModelRegistry, is_finished_checkpoint
+from services.prior.api.model_registry import ModelRegistry, is_finished_checkpoint
 
 
 def _copy(tiny_checkpoint: Path, to: Path, **config: object) -> Path:

@@ -11,9 +11,9 @@ import torch
 
 from protos import embodiment
 from protos.errors import InvalidInput
-from services.prior.guidance import PRESETS, Constraint, dense_hints
-from services.prior.pipeline import load_pipeline
-from services.prior.postprocess import features_to_trajectories
+from services.prior.sampling.guidance import PRESETS, Constraint, dense_hints
+from services.prior.sampling.pipeline import load_pipeline
+from services.prior.sampling.postprocess import features_to_trajectories
 
 
 def test_fast_preset_meets_keyframe_and_trajectory_constraints(tiny_checkpoint: Path) -> None:
@@ -89,7 +89,7 @@ def test_f_post_turns_real_features_into_a_trajectory(feature_clips) -> None:
 
 def test_omnicontrol_step_follows_calc_grad_scale() -> None:
     """τ = (20 / K)·max(σ², 0.01), K = constrained frames of the most constrained keypoint."""
-    from services.prior.guidance import omnicontrol_step
+    from services.prior.sampling.guidance import omnicontrol_step
 
     mask = torch.zeros(3, 200, 22, dtype=torch.bool)
     mask[0, 100, 5] = True  # one keyframe
@@ -104,7 +104,7 @@ def test_bench_prior_prints_the_summary_line(tiny_checkpoint: Path, capsys: pyte
     """``dreamctl bench prior`` runs both presets on the same prompts and ends with the issue's keys."""
     import json
 
-    from services.prior.bench import bench_prior
+    from services.prior.evaluation.bench import bench_prior
 
     omni = replace(PRESETS["omnicontrol"], steps=4, late_inner_iters=4)
     fast = replace(PRESETS["fast"], steps=4, final_iters=20)
@@ -123,7 +123,7 @@ def test_bench_prior_prints_the_summary_line(tiny_checkpoint: Path, capsys: pyte
 
 def test_bone_term_keeps_the_forearm_when_the_wrist_is_dragged(tiny_checkpoint: Path) -> None:
     """Without the bone term the guided wrist stretches its forearm; with it the length holds."""
-    from services.prior.guidance import bone_lengths
+    from services.prior.sampling.guidance import bone_lengths
 
     pipe = load_pipeline(tiny_checkpoint)
     far = Constraint("right_wrist", (30,), ((0.6, -0.3, 1.1),))

@@ -18,10 +18,10 @@ from protos.rotations import quat_to_mat_np
 from protos.tasks import TaskInstance
 from protos.trajectory import RobotTrajectory
 from services.common.motion_features import to_start_frame
-from services.prior.filters import Filter, FilterContext
-from services.prior.post_optimize import TASK_TERMS, PostOptResult, post_optimize
+from services.prior.filters.registry import Filter, FilterContext
 from services.prior.tasks import TASKS, TaskSample
-from services.prior.tasks.pipeline import screen
+from services.prior.tasks.post_optimize import TASK_TERMS, PostOptResult, post_optimize
+from services.prior.tasks.screening import screen
 
 T = 64
 """Frames of the test clip (3.2 s at 20 fps): one bucket, a short solve."""

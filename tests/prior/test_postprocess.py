@@ -10,7 +10,7 @@ from protos import embodiment as emb
 from protos.motion import FEATURE_FPS, decode_keypoints_np
 from services.common.kinematics import solver
 from services.common.kinematics.keypoints import frame_poses
-from services.prior.postprocess import (
+from services.prior.sampling.postprocess import (
     FLAT_ANKLE_HEIGHT_M,
     features_to_trajectories,
     foot_contacts,

@@ -1,4 +1,4 @@
-"""The robot description the page draws (``services.prior.robot_model``) and its routes.
+"""The robot description the page draws (``services.prior.api.robot_model``) and its routes.
 
 The reference is MuJoCo itself: the JSON tree, walked in numpy the way ``web/static/robot.js`` walks
 it, must put every body and every vertex of every STL file (as served) where ``mj_kinematics`` puts
@@ -18,8 +18,8 @@ from fastapi.testclient import TestClient
 from protos.api_robot import ROBOT_DESCRIPTION_SCHEMA
 from protos.embodiment import JOINT_NAMES, g1, load_model
 from protos.rotations import quat_to_mat_np
-from services.prior.app import create_app
-from services.prior.robot_model import VISUAL_GEOM_GROUP, describe_robot, g1_robot
+from services.prior.api.app import create_app
+from services.prior.api.robot_model import VISUAL_GEOM_GROUP, describe_robot, g1_robot
 from tests.prior.server_env import settings_for
 
 TOKEN = "k" * 32

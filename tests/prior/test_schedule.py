@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from services.prior.schedule import CosineSchedule
+from services.prior.model.schedule import CosineSchedule
 
 
 def test_cosine_schedule_decreases_from_one_to_zero() -> None:

@@ -14,7 +14,7 @@ from protos.errors import InvalidInput
 from protos.motion import MAX_FRAMES
 from protos.rotations import rotation_angle_np
 from protos.tasks import TASK_NAMES, KeypointTarget, Scene, SceneObject, TaskInstance
-from services.prior.guidance import dense_hints
+from services.prior.sampling.guidance import dense_hints
 from services.prior.tasks import TASKS, TaskSample, get_task
 from services.prior.tasks.geometry import elbow_wrist_length, palm_offset, rest_frame_pose
 

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from protos.errors import InvalidInput
-from services.prior.checkpoint import load_checkpoint, save_checkpoint
-from services.prior.train import TRAIN_PRESETS, StepAction, train
+from services.prior.model.checkpoint import load_checkpoint, save_checkpoint
+from services.prior.training.loop import TRAIN_PRESETS, StepAction, train
 
 
 def test_tiny_model_learns_and_checkpoints_round_trip(feature_clips, feature_stats, tmp_path: Path) -> None:

@@ -27,10 +27,10 @@ from protos.api_prior import TrainPresetName
 from protos.trajectory import RobotTrajectory
 from services.common.queue import Worker
 from services.common.redis_server import ensure_embedded, stop_embedded
-from services.prior.app import create_app
-from services.prior.train import TRAIN_PRESETS
-from services.prior.train_worker import TrainingHandler
-from services.prior.trainings import TrainingsService
+from services.prior.api.app import create_app
+from services.prior.training.jobs import TrainingsService
+from services.prior.training.loop import TRAIN_PRESETS
+from services.prior.training.worker import TrainingHandler
 from tests.prior.server_env import JAX_TEST_CACHE, settings_for, write_dataset
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -201,7 +201,7 @@ def test_killed_worker_is_reclaimed_and_resumes_from_its_checkpoint(
     assert 10 <= saved < 150 and before["step"] >= saved, (saved, before["step"])
 
     worker = _worker(client)
-    with caplog.at_level(logging.INFO, logger="services.prior.train_worker"):
+    with caplog.at_level(logging.INFO, logger="services.prior.training.worker"):
         _until("the re-claim", lambda: worker.run_once(block_ms=200) == "m2", timeout_s=60)
     assert f"resuming at step {saved}" in caplog.text
     s = client.get("/v1/trainings/m2").json()

@@ -30,9 +30,9 @@ import uvicorn
 
 from protos.embodiment import JOINT_NAMES, load_model
 from services.common.redis_server import ensure_embedded, stop_embedded
-from services.prior.app import create_app
-from services.prior.robot_model import g1_robot
-from services.prior.web import THREE_DIR, WEB_DIR
+from services.prior.api.app import create_app
+from services.prior.api.robot_model import g1_robot
+from services.prior.api.web import THREE_DIR, WEB_DIR
 from tests.prior.server_env import settings_for
 
 CHROMIUM = "/usr/bin/chromium"

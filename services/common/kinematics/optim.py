@@ -1,7 +1,7 @@
 """The one projected-Adam loop every trajectory optimisation of the G1 runs (issue 17).
 
 Retargeting and F_post (``solver.solve``) and the prior's post-optimisation
-(``services.prior.post_optimize``) minimise different costs over the same kind of variables — joint
+(``services.prior.tasks.post_optimize``) minimise different costs over the same kind of variables — joint
 angles, root position, root rotation vector (and a scale) for B clips × L frames — with the same
 method: Adam with a cosine-decayed step, every step projected onto the joint limit box with the
 locked waist held at zero. This module is that method, once; the callers only supply a loss.

@@ -1,7 +1,7 @@
 """Human joints → G1 on the shared optimiser: the defaults and the solve that every retargeting uses.
 
 The retarget service (``services.retarget.retargeter``: windows, buckets, stitching, metrics) and
-the prior's prompt-calibration baseline (``services.prior.baseline_calib``: generated human clips)
+the prior's prompt-calibration baseline (``services.prior.evaluation.calibration``: generated human clips)
 both track the 13 retargeting correspondences (``protos.embodiment.RETARGET_CORRESPONDENCES``) with
 the cost weights and solver settings defined here, once.
 """

@@ -19,9 +19,9 @@ from protos.errors import InvalidInput
 from protos.motion import FEATURE_FPS, MAX_FRAMES
 from protos.rotations import mat_to_quat_np
 from protos.tasks import FilterSpec, HandInterval, KeypointTarget, TaskInstance
-from services.prior.guidance import Constraint
-from services.prior.post_optimize import PostOptWeights
+from services.prior.sampling.guidance import Constraint
 from services.prior.tasks.geometry import elbow_wrist_length, nominal_feet
+from services.prior.tasks.post_optimize import PostOptWeights
 
 __all__ = [
     "FeetStance",
@@ -185,7 +185,7 @@ class TaskTemplate(ABC):
     pre_filters: tuple[FilterSpec, ...] = ()
     """Filters run on the F_post trajectory before post-optimisation (Bimanual Pick's root yaw)."""
     filters: tuple[FilterSpec, ...] = ()
-    """Filters run after post-optimisation (``services.prior.filters``)."""
+    """Filters run after post-optimisation (``services.prior.filters.registry``)."""
     post_weights: PostOptWeights = field(default_factory=PostOptWeights)
     """Post-optimisation cost weights of this task."""
     sdf_frames: tuple[str, ...] = ()

@@ -21,9 +21,9 @@ from protos.tasks import (
     SceneObject,
     TaskInstance,
 )
-from services.prior.post_optimize import PostOptWeights
 from services.prior.tasks.base import FeetStance, TaskTemplate, closed_from, frame_in, spec, uniform
 from services.prior.tasks.deep_squat import STANCE_WEIGHTS
+from services.prior.tasks.post_optimize import PostOptWeights
 
 __all__ = ["BimanualPickTask"]
 

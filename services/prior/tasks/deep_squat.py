@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from protos.tasks import FilterSpec, HandSchedule, KeypointTarget, Scene, TaskInstance
-from services.prior.post_optimize import PostOptWeights
 from services.prior.tasks.base import FeetStance, TaskTemplate, frame_in, spec, uniform
+from services.prior.tasks.post_optimize import PostOptWeights
 
 __all__ = ["STANCE_WEIGHTS", "DeepSquatTask"]
 

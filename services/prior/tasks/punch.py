@@ -20,8 +20,8 @@ from protos.tasks import (
     SceneObject,
     TaskInstance,
 )
-from services.prior.post_optimize import PostOptWeights
 from services.prior.tasks.base import FeetStance, TaskTemplate, frame_in, spec, uniform
+from services.prior.tasks.post_optimize import PostOptWeights
 
 __all__ = ["PunchTask", "StepPunchTask"]
 

@@ -27,8 +27,8 @@ from safetensors.torch import load_file, save_file
 
 from protos.errors import InvalidInput
 from services.common.artifacts import atomic_write_json
-from services.prior.model import ControlledMotionModel, ModelConfig
-from services.prior.schedule import ScheduleConfig
+from services.prior.model.network import ControlledMotionModel, ModelConfig
+from services.prior.model.schedule import ScheduleConfig
 
 __all__ = ["Checkpoint", "load_checkpoint", "load_mdm_weights", "save_checkpoint"]
 

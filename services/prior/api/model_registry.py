@@ -21,7 +21,7 @@ from protos.errors import InvalidInput
 from services.common.artifacts import ARTIFACT_ID_PATTERN, ArtifactKind, ArtifactStore
 
 if TYPE_CHECKING:
-    from services.prior.pipeline import PriorPipeline
+    from services.prior.sampling.pipeline import PriorPipeline
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -32,7 +32,7 @@ __all__ = [
 ]
 
 CHECKPOINT_FORMAT = "dreamctl.prior_checkpoint/1"
-"""``format`` of a prior checkpoint's ``config.json`` (``services.prior.checkpoint``)."""
+"""``format`` of a prior checkpoint's ``config.json`` (``services.prior.model.checkpoint``)."""
 
 _WEIGHTS = ("model.safetensors", "stats.safetensors")
 """Files a checkpoint needs besides ``config.json`` to be sampled from."""
@@ -164,7 +164,7 @@ class ModelRegistry:
 
     def pipeline(self, model_id: str) -> PriorPipeline:
         """The loaded pipeline of a known model (loaded once, thread-safe)."""
-        from services.prior.pipeline import load_pipeline
+        from services.prior.sampling.pipeline import load_pipeline
 
         with self._lock:
             path = self.models[model_id].path

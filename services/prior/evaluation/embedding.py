@@ -9,7 +9,7 @@ its own on the robot-space dataset, in the same spirit:
   "movement encoder" downsamples by 4) → bidirectional GRU over the valid steps (packed, so the
   padding never enters) → MLP → ``embed_dim``, L2-normalised. Padded steps are zeroed after every
   layer, which makes a window's embedding independent of what it is batched with;
-* **text encoder**: the frozen MiniLM sentence embedding (``services.prior.text_encoder``, 384-dim)
+* **text encoder**: the frozen MiniLM sentence embedding (``services.prior.model.text_encoder``, 384-dim)
   → MLP → ``embed_dim``, L2-normalised;
 * **loss**: symmetric InfoNCE (CLIP) with a learnable temperature (initialised at 0.07). Rows of a
   batch that share a caption are all positives of each other (a multi-positive target), because
@@ -19,7 +19,7 @@ its own on the robot-space dataset, in the same spirit:
 The metrics computed in this embedding space live here too: ``frechet_distance`` (FID),
 ``r_precision``, ``matching_score`` (MM-Dist) and ``diversity``.
 
-Files (a directory, like ``services.prior.checkpoint``; never pickle)::
+Files (a directory, like ``services.prior.model.checkpoint``; never pickle)::
 
     config.json          format dreamctl.prior_evaluator/1, architecture, text encoder, training
     model.safetensors    weights
@@ -47,8 +47,8 @@ from tqdm import tqdm
 from protos.errors import InvalidInput
 from protos.motion import FEATURE_DIM, MAX_FRAMES, feature_statistics
 from services.common.artifacts import atomic_write_json
-from services.prior.data import MotionClip
-from services.prior.text_encoder import get_text_encoder
+from services.prior.model.text_encoder import get_text_encoder
+from services.prior.training.data import MotionClip
 
 __all__ = [
     "EVALUATOR_FORMAT",
@@ -114,7 +114,7 @@ class EvaluatorTrainConfig:
     seed: int = 0
     """Seeds initialisation, batches and captions."""
     text_encoder: str = "minilm"
-    """Frozen sentence encoder (``services.prior.text_encoder``)."""
+    """Frozen sentence encoder (``services.prior.model.text_encoder``)."""
     threads: int | None = 1
     """torch intra-op threads while training (restored afterwards; None: leave torch's setting). The
     small GRU gains little from more threads, and on a busy 2-core machine two threads ran ≈ 6×

@@ -6,11 +6,11 @@ wrist, held at a sparse random set of ground-truth keyframes, as OmniControl eva
 reports per row (``real``: the ground-truth windows themselves; ``text_only``; ``controlled``):
 
 * FID, R-precision top-1/2/3, matching score and diversity in the embedding space of the
-  project's robot-space evaluator (``services.prior.eval_model``; the HumanML3D evaluator is
+  project's robot-space evaluator (``services.prior.evaluation.embedding``; the HumanML3D evaluator is
   human-only and not available offline, so the numbers are not comparable to HumanML3D's);
 * Control L2, Traj. err and Loc. err (OmniControl's definitions, 0.5 m);
 * the G1 foot-skating ratio, and the fraction of samples passing the filters of the prior's one
-  registry (``services.prior.filters``) on their robot trajectories (F_post, as the server).
+  registry (``services.prior.filters.registry``) on their robot trajectories (F_post, as the server).
 
 Definitions and thresholds: ``docs/prior.md`` ("Evaluation").
 """
@@ -35,10 +35,16 @@ from protos.metrics import foot_skating_ratio
 from protos.motion import FEATURE_FPS, FEATURE_SLICES, MAX_FRAMES, decode_keypoints_np
 from protos.trajectory import RobotTrajectory
 from services.common.artifacts import atomic_write_json
-from services.prior.data import MotionClip
-from services.prior.eval_model import Evaluator, diversity, frechet_distance, matching_score, r_precision
-from services.prior.filters import Filter, FilterContext, FilterVerdict, run_filters
-from services.prior.guidance import PRESETS
+from services.prior.evaluation.embedding import (
+    Evaluator,
+    diversity,
+    frechet_distance,
+    matching_score,
+    r_precision,
+)
+from services.prior.filters.registry import Filter, FilterContext, FilterVerdict, run_filters
+from services.prior.sampling.guidance import PRESETS
+from services.prior.training.data import MotionClip
 
 __all__ = [
     "DEFAULT_FILTERS",
@@ -148,7 +154,7 @@ class EvalSample:
 
 
 DEFAULT_FILTERS: tuple[Filter, ...] = (Filter("constraint_error"), Filter("root_height"), Filter("foot_slip"))
-"""Task-free filters of the prior's one registry (``services.prior.filters``, their thresholds live
+"""Task-free filters of the prior's one registry (``services.prior.filters.registry``, their thresholds live
 there), run on each sample's robot trajectory (F_post, as the server solves it); the prior server
 adds the task filters."""
 
@@ -159,7 +165,7 @@ def on_robot(samples: Sequence[EvalSample]) -> list[EvalSample]:
     ``postprocess.features_to_trajectories`` with the sample's constraints as robot targets; the
     samples of one length are solved together.
     """
-    from services.prior.postprocess import features_to_trajectories
+    from services.prior.sampling.postprocess import features_to_trajectories
 
     out: list[EvalSample] = list(samples)
     by_length: dict[int, list[int]] = {}
@@ -200,7 +206,7 @@ class EvalConfig:
     batch_size: int = 16
     """Clips sampled together (one length per batch)."""
     preset: str = "fast"
-    """Guidance preset (``services.prior.guidance.PRESETS``)."""
+    """Guidance preset (``services.prior.sampling.guidance.PRESETS``)."""
     seed: int = 0
     """Seeds the windows, captions, constraints, sampling noise and the metrics' draws."""
     rows: tuple[str, ...] = ROWS
@@ -349,7 +355,7 @@ def _row(
 
 
 _NOTES = (
-    "Embeddings come from the project's robot-space evaluator (services.prior.eval_model), not the "
+    "Embeddings come from the project's robot-space evaluator (services.prior.evaluation.embedding), not the "
     "HumanML3D evaluator (human-only, not available offline): values are not comparable to HumanML3D's.",
     "FID's reference is every window of the split; the real row's FID is the floor set by the sample "
     "size. Chance R-precision top-k is k / counts.r_precision_candidates.",
@@ -368,7 +374,7 @@ def evaluate(
     """Evaluate a prior on the windows of a split (module doc).
 
     Args:
-        pipe: A ``services.prior.pipeline.PriorPipeline``.
+        pipe: A ``services.prior.sampling.pipeline.PriorPipeline``.
         evaluator: The robot-space evaluator.
         windows: The split's windows (raw (N, 263) features, N ≥ 2, and captions); FID's
             reference uses all of them, the rows ``num_samples`` drawn from them.
@@ -486,8 +492,8 @@ def run_eval(
     The prior samples on ``device`` (``load_pipeline``); the small embedding evaluator and F_post
     run on the CPU.
     """
-    from services.prior.eval_model import load_evaluator
-    from services.prior.pipeline import load_pipeline
+    from services.prior.evaluation.embedding import load_evaluator
+    from services.prior.sampling.pipeline import load_pipeline
 
     (config or EvalConfig()).validate()
     t0 = time.perf_counter()

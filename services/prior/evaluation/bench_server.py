@@ -31,7 +31,7 @@ import numpy as np
 
 __all__ = ["BenchConfig", "bench_prior_server", "request_body"]
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 @dataclass(frozen=True)
@@ -133,10 +133,10 @@ def _offline(cfg: BenchConfig, checkpoint: Path) -> float:
     import torch
 
     from protos.api_prior import SampleRequest
-    from services.prior.guidance import PRESETS
-    from services.prior.pipeline import load_pipeline
-    from services.prior.postprocess import features_to_trajectories
-    from services.prior.serving import prepare, row_seed
+    from services.prior.sampling.guidance import PRESETS
+    from services.prior.sampling.pipeline import load_pipeline
+    from services.prior.sampling.postprocess import features_to_trajectories
+    from services.prior.sampling.serving import prepare, row_seed
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -174,8 +174,8 @@ def bench_prior_server(cfg: BenchConfig) -> dict[str, float | None]:
     """Run both arms; print one JSON line per arm, then the summary line; returns the summary."""
     from services.common.artifacts import ArtifactStore
     from services.common.settings import load_settings
+    from services.prior.api.model_registry import resolve_checkpoint
     from services.prior.config import PriorSettings
-    from services.prior.models import resolve_checkpoint
 
     _, checkpoint = resolve_checkpoint(
         ArtifactStore.from_settings(load_settings(PriorSettings)), cfg.checkpoint

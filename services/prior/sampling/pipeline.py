@@ -2,7 +2,7 @@
 
 ``PriorPipeline.sample`` draws B clips of N frames for B texts with optional spatial constraints,
 classifier-free guidance (conditional and unconditional passes batched into one forward), and a
-guidance preset (``services.prior.guidance.PRESETS``).
+guidance preset (``services.prior.sampling.guidance.PRESETS``).
 
 Devices: the pipeline runs on ``device`` (``cpu`` by default; ``cuda[:N]``). Noise is drawn on
 the CPU from the caller's generators and moved, so a seed gives the same draw on every device (up
@@ -21,7 +21,9 @@ import torch
 
 from protos.motion import decode_keypoints_torch
 from services.common.devices import autocast, torch_device
-from services.prior.guidance import (
+from services.prior.model.network import ControlledMotionModel
+from services.prior.model.schedule import CosineSchedule
+from services.prior.sampling.guidance import (
     GuidancePreset,
     bone_lengths,
     bone_loss,
@@ -29,8 +31,6 @@ from services.prior.guidance import (
     constraint_loss,
     omnicontrol_step,
 )
-from services.prior.model import ControlledMotionModel
-from services.prior.schedule import CosineSchedule
 
 __all__ = ["PriorPipeline", "SampleOutput", "load_pipeline"]
 
@@ -253,8 +253,8 @@ def load_pipeline(
     """
     from pathlib import Path
 
-    from services.prior.checkpoint import load_checkpoint
-    from services.prior.text_encoder import get_text_encoder
+    from services.prior.model.checkpoint import load_checkpoint
+    from services.prior.model.text_encoder import get_text_encoder
 
     dev = torch_device(device)
     ck = load_checkpoint(Path(str(path)))

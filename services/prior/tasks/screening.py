@@ -14,10 +14,10 @@ from dataclasses import dataclass
 from protos.errors import InvalidInput
 from protos.tasks import FilterSpec
 from protos.trajectory import RobotTrajectory
-from services.prior.filters import FilterContext, FilterVerdict, all_passed, run_filters
-from services.prior.post_optimize import PostOptConfig, PostOptResult, post_optimize
+from services.prior.filters.registry import FilterContext, FilterVerdict, all_passed, run_filters
 from services.prior.tasks import get_task
 from services.prior.tasks.base import TaskSample, TaskTemplate
+from services.prior.tasks.post_optimize import PostOptConfig, PostOptResult, post_optimize
 
 __all__ = ["ScreenedClip", "screen"]
 

@@ -26,9 +26,9 @@ from protos import embodiment as emb
 from protos.metrics import foot_skating_ratio
 from protos.motion import FEATURE_FPS
 from services.common.kinematics.keypoints import frame_poses
-from services.prior.guidance import PRESETS, Constraint, GuidancePreset, dense_hints
-from services.prior.pipeline import PriorPipeline, load_pipeline
-from services.prior.postprocess import features_to_trajectories
+from services.prior.sampling.guidance import PRESETS, Constraint, GuidancePreset, dense_hints
+from services.prior.sampling.pipeline import PriorPipeline, load_pipeline
+from services.prior.sampling.postprocess import features_to_trajectories
 
 __all__ = ["bench_prior", "robot_control_error", "run_presets"]
 

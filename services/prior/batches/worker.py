@@ -1,6 +1,6 @@
 """The ``prior-batch`` job handler and the worker process that runs it (``dreamctl prior worker``).
 
-A batch job repeats rounds (``services.prior.rounds``) until ``count`` trajectories were accepted
+A batch job repeats rounds (``services.prior.batches.rounds``) until ``count`` trajectories were accepted
 or the sample budget is spent, then commits the batch artifact (``BatchesService.finalise``).
 It starts after the last stored round, so a job re-claimed from a killed worker neither loses nor
 repeats accepted trajectories; rounds are deterministic in (seed, round), so where a round is
@@ -20,7 +20,7 @@ from protos.jobs import JobState
 from services.common.artifacts import ArtifactStore
 from services.common.queue import JobContext, Worker, run_until_signalled
 from services.common.redis_server import connect
-from services.prior.batches import BatchesService, work_dir
+from services.prior.batches.jobs import BatchesService, work_dir
 from services.prior.config import PriorSettings
 
 __all__ = ["BatchHandler", "enable_jax_cache", "run_worker"]
@@ -39,7 +39,7 @@ class BatchHandler:
 
     def pipeline(self, checkpoint: str) -> Any:
         """The loaded pipeline of a checkpoint directory (once per process)."""
-        from services.prior.pipeline import load_pipeline
+        from services.prior.sampling.pipeline import load_pipeline
 
         with self._lock:
             if checkpoint not in self._pipelines:
@@ -51,8 +51,8 @@ class BatchHandler:
 
     def __call__(self, job: JobState, ctx: JobContext) -> dict[str, Any]:
         """Run (or resume) one batch."""
-        from services.prior.guidance import PRESETS
-        from services.prior.rounds import draw_round, read_rounds, write_round
+        from services.prior.batches.rounds import draw_round, read_rounds, write_round
+        from services.prior.sampling.guidance import PRESETS
         from services.prior.tasks import get_task
 
         if (done := self.service.manifest(job.id)) is not None:

@@ -1,6 +1,6 @@
 """The ``prior-train`` job handler and its worker process (``dreamctl prior train-worker``).
 
-A job loads the ``train`` split of its dataset, trains (``services.prior.train.train``) into its
+A job loads the ``train`` split of its dataset, trains (``services.prior.training.loop.train``) into its
 run's ``checkpoint/`` — resuming from it when an earlier attempt died, so the step count
 continues — appends a ``progress.jsonl`` line every ``max(1, steps // 500)`` steps, saves on the
 preset's step interval and every ``train_save_every_s``, saves and stops when cancelled, and
@@ -26,11 +26,11 @@ from services.common.artifacts import ArtifactKind, ArtifactStore
 from services.common.queue import JobContext, Worker, run_until_signalled
 from services.common.redis_server import connect
 from services.prior.config import PriorSettings
-from services.prior.trainings import COMMITTED_FILES, ProgressLog, TrainingsService
+from services.prior.training.jobs import COMMITTED_FILES, ProgressLog, TrainingsService
 
 if TYPE_CHECKING:
-    from services.prior.data import MotionClip
-    from services.prior.train import StepAction
+    from services.prior.training.data import MotionClip
+    from services.prior.training.loop import StepAction
 
 __all__ = ["PROGRESS_LINES", "ProgressReporter", "TrainingHandler", "load_dataset", "run_train_worker"]
 
@@ -48,7 +48,7 @@ def load_dataset(
     Raises:
         InvalidInput: naming ``dataset``: unreadable, no training windows, or bad statistics.
     """
-    from services.prior.data import load_mixture
+    from services.prior.training.data import load_mixture
 
     try:
         datasets, weights, mean, std = load_mixture([str(path)], split="train")
@@ -147,7 +147,7 @@ class TrainingHandler:
 
     def __call__(self, job: JobState, ctx: JobContext) -> dict[str, Any]:
         """Train (or resume) one prior and commit it."""
-        from services.prior.train import TRAIN_PRESETS, train
+        from services.prior.training.loop import TRAIN_PRESETS, train
 
         s, p = self.service.settings, job.payload
         model = str(p["model"])

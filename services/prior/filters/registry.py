@@ -34,7 +34,7 @@ from protos.rotations import quat_to_mat_np, rotation_angle_np
 from protos.tasks import FilterSpec, TaskInstance
 from protos.trajectory import RobotTrajectory
 from services.common.kinematics.keypoints import frame_poses, has_frame
-from services.prior.dynamics import DynamicsParams, analyse
+from services.prior.filters.dynamics import DynamicsParams, analyse
 from services.prior.tasks.geometry import sole_points
 
 __all__ = [

@@ -8,7 +8,7 @@ reaction the feet would need. The floor can only push, and only through the sole
 is realisable only if its centre of pressure (CoP; on flat ground the zero-moment point) lies in
 the support polygon — the convex hull of the sole corners touching the floor. A reference whose
 CoP leaves the polygon asks the tracker for a motion no balance controller can follow; the
-``dynamics`` filter of ``services.prior.filters`` rejects it.
+``dynamics`` filter of ``services.prior.filters.registry`` rejects it.
 
 Method, per clip:
 

@@ -7,7 +7,7 @@ three.js from the npm registry, installed into ``web/node_modules/`` by ``script
 Without it the page still loads and says that three.js is missing.
 
 The page draws the robot from ``robot_router``: ``GET /v1/robot`` (the G1's body tree, joints and
-visual meshes, ``protos.api_robot.RobotDescription``, from ``services.prior.robot_model``) and
+visual meshes, ``protos.api_robot.RobotDescription``, from ``services.prior.api.robot_model``) and
 ``GET /v1/robot/meshes/{file}`` (the STL files of that model, and only those). Both carry a strong
 ETag of their content and answer ``304`` to a matching ``If-None-Match``.
 """
@@ -27,11 +27,11 @@ from protos.api import ErrorBody
 from protos.api_robot import RobotDescription
 from protos.embodiment import FEATURE_KEYPOINT_NAMES, SMPL_PARENTS
 from protos.motion import FEATURE_FPS, MAX_FRAMES
-from services.prior.robot_model import MESH_FILE_PATTERN, g1_robot
+from services.prior.api.robot_model import MESH_FILE_PATTERN, g1_robot
 
 __all__ = ["STL_MEDIA_TYPE", "THREE_DIR", "WEB_DIR", "mount_web", "page_config", "robot_router"]
 
-WEB_DIR = Path(__file__).with_name("web")
+WEB_DIR = Path(__file__).resolve().parents[1] / "web"
 """The page's files."""
 THREE_DIR = WEB_DIR / "node_modules" / "three"
 """three.js as npm installed it."""

@@ -9,7 +9,7 @@ Job ``<id>`` (default: the model id) trains in ``<home>/runs/prior-train-<id>/``
 and, once done, commits ``<home>/checkpoints/<model>/`` (``config.json``, weights, EMA, statistics
 and ``training.json``, the record of the job) through the store's staging rename. A checkpoint
 there is therefore always a finished one, which the prior server then serves by id
-(``services.prior.models``). Same id ⇒ same paths: a re-claimed job resumes from ``checkpoint/``,
+(``services.prior.api.model_registry``). Same id ⇒ same paths: a re-claimed job resumes from ``checkpoint/``,
 drops the progress lines past it and continues the step count.
 """
 
@@ -82,7 +82,7 @@ class TrainingsService:
                 ``body.model`` when the id is the default), the model's checkpoint exists, or an
                 active job trains the same model (``body.model``).
         """
-        from services.prior.train import TRAIN_PRESETS
+        from services.prior.training.loop import TRAIN_PRESETS
 
         if not (self.dataset_dir(request.dataset) / "manifest.json").is_file():
             raise InvalidInput(

@@ -23,8 +23,8 @@ import numpy as np
 from protos.tasks import FilterSpec
 from protos.trajectory import RobotTrajectory
 from services.common.artifacts import atomic_write_json
-from services.prior.guidance import GuidancePreset
-from services.prior.pipeline import PriorPipeline
+from services.prior.sampling.guidance import GuidancePreset
+from services.prior.sampling.pipeline import PriorPipeline
 from services.prior.tasks.base import TaskTemplate
 
 __all__ = ["RoundResult", "draw_round", "read_rounds", "round_files", "write_round"]
@@ -76,10 +76,10 @@ def draw_round(
 
     import torch
 
-    from services.prior.guidance import dense_hints
-    from services.prior.postprocess import features_to_trajectories
-    from services.prior.serving import filter_result, row_seed
-    from services.prior.tasks.pipeline import screen
+    from services.prior.sampling.guidance import dense_hints
+    from services.prior.sampling.postprocess import features_to_trajectories
+    from services.prior.sampling.serving import filter_result, row_seed
+    from services.prior.tasks.screening import screen
 
     t0 = time.perf_counter()
     rng = np.random.default_rng([seed, r])

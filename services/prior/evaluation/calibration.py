@@ -7,7 +7,7 @@ multiplied by f; each candidate human clip is retargeted to the G1 with the shar
 (``services.common.kinematics.retarget``: the 13 correspondences, the retarget service's weights,
 the fixed human → robot scale of the training subjects); the candidate whose robot keypoints (FK)
 are closest to the robot-space constraints is kept and screened by the task's post-optimisation
-and filters (``services.prior.tasks.pipeline.screen``). The comparison is our robot-space prior on
+and filters (``services.prior.tasks.screening.screen``). The comparison is our robot-space prior on
 the same prompts and seeds (fast preset, F_post, the same screening).
 
 The human model is the prior's model and training loop unchanged, trained on the source human
@@ -16,7 +16,7 @@ keypoints of a robot-space dataset (``protos.robot_dataset`` ``source_keypoints`
 directory holds ``human_space.json`` (dataset, retarget scale) beside the usual files.
 
 Metrics per method (docs/prior.md): FID of the kept trajectories' robot features against every
-window of the dataset (the robot-space evaluator, ``services.prior.eval_model``), Control L2 (m,
+window of the dataset (the robot-space evaluator, ``services.prior.evaluation.embedding``), Control L2 (m,
 robot keypoints by FK vs the constraints, before post-optimisation), valid-trajectory % (kept
 trajectories passing every filter), samples drawn per valid trajectory, and wall time.
 """
@@ -41,7 +41,7 @@ from protos.errors import InvalidInput
 from protos.human import REQUIRED_HUMAN_JOINTS
 from protos.motion import MAX_FRAMES, feature_statistics
 from services.common.motion_features import encode_human_features
-from services.prior.data import MotionClip
+from services.prior.training.data import MotionClip
 
 __all__ = [
     "HUMAN_META",
@@ -122,19 +122,19 @@ def load_human_data(dataset: Path, split: str | None = "train") -> HumanData:
 def train_human_model(
     data: HumanData, out: Path, config: Any, dataset: Path | None = None, progress: bool = True
 ) -> Path:
-    """Train the prior's model on human features (``services.prior.train.train`` unchanged).
+    """Train the prior's model on human features (``services.prior.training.loop.train`` unchanged).
 
     Args:
         data: ``load_human_data``'s result.
         out: Checkpoint directory (resumed if present).
-        config: A ``services.prior.train.TrainConfig``.
+        config: A ``services.prior.training.loop.TrainConfig``.
         dataset: Recorded in ``human_space.json``.
         progress: Show a progress bar.
 
     Returns:
         ``out``, with ``human_space.json`` written.
     """
-    from services.prior.train import train
+    from services.prior.training.loop import train
 
     out = Path(out)
     train(out, {"human": data.clips}, {"human": 1.0}, data.mean, data.std, config, progress=progress)
@@ -178,7 +178,7 @@ class CalibConfig:
     scales: tuple[float, ...] = ()
     """Prompt scale factors (human / robot); empty: the height ratio × ``SCALE_GRID``."""
     preset: str = "fast"
-    """Guidance preset of both models (``services.prior.guidance.PRESETS``)."""
+    """Guidance preset of both models (``services.prior.sampling.guidance.PRESETS``)."""
     seed: int = 0
     """Seeds the prompts and the sampling noise (prompt p: ``seed + p``, both methods)."""
     robot_best_of: int = 1
@@ -195,7 +195,7 @@ class CalibConfig:
 
     def validate(self) -> None:
         """Raise ``InvalidInput`` naming the CLI flag of a bad value."""
-        from services.prior.guidance import PRESETS
+        from services.prior.sampling.guidance import PRESETS
         from services.prior.tasks import TASKS
 
         if self.task not in TASKS:
@@ -325,7 +325,7 @@ class _Method:
 
 def _hints(samples: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
     """(P, N, 22, 3) robot-space targets and (P, N, 22) masks of task samples."""
-    from services.prior.guidance import dense_hints
+    from services.prior.sampling.guidance import dense_hints
 
     pairs = [dense_hints(list(s.constraints), s.num_frames) for s in samples]
     return np.stack([h.numpy() for h, _ in pairs]), np.stack([m.numpy() for _, m in pairs])
@@ -358,7 +358,7 @@ def _calibrate(
     cfg: CalibConfig,
 ) -> _Method:
     """Prompt calibration: every scale per prompt, retarget, keep the closest in robot space."""
-    from services.prior.guidance import PRESETS
+    from services.prior.sampling.guidance import PRESETS
 
     t0 = time.perf_counter()
     S, P = len(scales), len(samples)
@@ -402,8 +402,8 @@ def _robot(
     Draws ``cfg.robot_best_of`` candidates per prompt (one batch from seed + p) and returns two
     methods: candidate 0 of every prompt, and the candidate closest to the constraints.
     """
-    from services.prior.guidance import PRESETS
-    from services.prior.postprocess import PostConfig, features_to_trajectories
+    from services.prior.sampling.guidance import PRESETS
+    from services.prior.sampling.postprocess import PostConfig, features_to_trajectories
 
     t0 = time.perf_counter()
     k = cfg.robot_best_of
@@ -457,9 +457,9 @@ def _metrics(
 ) -> dict[str, Any]:
     """Screen the kept trajectories and compute the method's row (module doc)."""
     from services.common.motion_features import encode_trajectory
-    from services.prior.eval_model import frechet_distance
-    from services.prior.post_optimize import PostOptConfig
-    from services.prior.tasks.pipeline import screen
+    from services.prior.evaluation.embedding import frechet_distance
+    from services.prior.tasks.post_optimize import PostOptConfig
+    from services.prior.tasks.screening import screen
 
     t0 = time.perf_counter()
     post = PostOptConfig()
@@ -507,12 +507,12 @@ def _metrics(
 
 
 _NOTES = (
-    "FID uses the project's robot-space evaluator (services.prior.eval_model) on robot features of "
+    "FID uses the project's robot-space evaluator (services.prior.evaluation.embedding) on robot features of "
     "the kept trajectories against every window of the dataset; with the tiny demo data (tens of "
     "windows, one sample per prompt) it is noisy: compare methods run together, not across runs.",
     "Control L2: mean distance of the robot's keypoints (FK) to the robot-space constraints on the "
     "constrained entries, before post-optimisation; valid % counts kept trajectories passing every "
-    "task filter after post-optimisation (services.prior.tasks.pipeline.screen).",
+    "task filter after post-optimisation (services.prior.tasks.screening.screen).",
     "samples_per_valid: candidates drawn (prompt calibration: one per scale per prompt; the robot "
     "model: one per prompt) divided by valid trajectories; null when none is valid.",
 )
@@ -530,9 +530,9 @@ def run_baseline(
     """Run both methods on the same prompts and seeds and report them side by side.
 
     Args:
-        robot_pipe: The robot-space prior (``services.prior.pipeline.PriorPipeline``).
+        robot_pipe: The robot-space prior (``services.prior.sampling.pipeline.PriorPipeline``).
         human_pipe: The human-space model (same class, human features).
-        evaluator: The robot-space evaluator (``services.prior.eval_model.Evaluator``).
+        evaluator: The robot-space evaluator (``services.prior.evaluation.embedding.Evaluator``).
         reference_features: Raw robot features of the dataset's windows (FID's reference).
         retarget_scale: Human → robot scale of the human model's subjects.
         config: Options.
@@ -541,7 +541,7 @@ def run_baseline(
     Returns:
         The JSON-ready report (``REPORT_SCHEMA``; keys in docs/prior.md).
     """
-    from services.prior.guidance import PRESETS
+    from services.prior.sampling.guidance import PRESETS
     from services.prior.tasks import get_task
 
     cfg = config or CalibConfig()
@@ -613,8 +613,8 @@ def run_files(
 ) -> dict[str, Any]:
     """Load both models and the evaluator, ``run_baseline``, write ``out`` (JSON) and its ``.md`` table."""
     from services.common.artifacts import atomic_write_json
-    from services.prior.eval_model import load_evaluator
-    from services.prior.pipeline import load_pipeline
+    from services.prior.evaluation.embedding import load_evaluator
+    from services.prior.sampling.pipeline import load_pipeline
 
     t0 = time.perf_counter()
     robot, human, ev = load_pipeline(checkpoint), load_pipeline(human_checkpoint), load_evaluator(evaluator)

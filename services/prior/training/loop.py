@@ -22,11 +22,11 @@ import torch
 from tqdm import tqdm
 
 from services.common.devices import autocast, torch_device
-from services.prior.checkpoint import load_checkpoint, load_mdm_weights, save_checkpoint
-from services.prior.data import MixtureSampler, MotionClip, sample_hints
-from services.prior.model import PRESETS, ControlledMotionModel, ModelConfig
-from services.prior.schedule import CosineSchedule, ScheduleConfig
-from services.prior.text_encoder import TextEncoderLike, get_text_encoder
+from services.prior.model.checkpoint import load_checkpoint, load_mdm_weights, save_checkpoint
+from services.prior.model.network import PRESETS, ControlledMotionModel, ModelConfig
+from services.prior.model.schedule import CosineSchedule, ScheduleConfig
+from services.prior.model.text_encoder import TextEncoderLike, get_text_encoder
+from services.prior.training.data import MixtureSampler, MotionClip, sample_hints
 
 __all__ = ["TRAIN_PRESETS", "StepAction", "StepHook", "TrainConfig", "TrainResult", "train"]
 
@@ -38,7 +38,7 @@ class TrainConfig:
     """Training options (stored in the checkpoint)."""
 
     model: str = "demo"
-    """Model preset name (``services.prior.model.PRESETS``)."""
+    """Model preset name (``services.prior.model.network.PRESETS``)."""
     steps: int = 3000
     """Optimiser steps."""
     batch_size: int = 32

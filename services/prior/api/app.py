@@ -1,10 +1,10 @@
 """HTTP routes of the prior server (``dreamctl serve prior``). Routes only.
 
 ``GET /v1/models``, ``GET /v1/tasks[/{name}]``, ``POST /v1/samples`` (dynamic batching,
-``services.prior.batcher``), ``POST /v1/batches``, ``GET /v1/batches/{id}`` and
+``services.prior.sampling.request_batcher``), ``POST /v1/batches``, ``GET /v1/batches/{id}`` and
 ``GET /v1/batches/{id}/trajectories``, ``POST /v1/trainings``, ``GET`` and ``DELETE
 /v1/trainings/{id}``; ``GET /v1/robot[/meshes/{file}]`` (the G1 the page draws,
-``services.prior.web``). Schemas: ``protos.api_prior``; batch work is done by ``dreamctl prior worker``
+``services.prior.api.web``). Schemas: ``protos.api_prior``; batch work is done by ``dreamctl prior worker``
 processes and trainings by ``dreamctl prior train-worker`` processes: this process only talks to
 Redis and the store for them. A model a training commits is served by id at once.
 """
@@ -49,11 +49,12 @@ from services.common.app import metrics_registry, settings_dependency, store_ser
 from services.common.artifacts import ArtifactStore, validate_artifact_id
 from services.common.redis_server import connect
 from services.common.settings import load_settings
-from services.prior.batcher import DynamicBatcher, QueueFull
-from services.prior.batches import BatchesService
+from services.prior.api.model_registry import ModelRegistry
+from services.prior.api.web import mount_web, robot_router
+from services.prior.batches.jobs import BatchesService
 from services.prior.config import PriorSettings
-from services.prior.models import ModelRegistry
-from services.prior.serving import (
+from services.prior.sampling.request_batcher import DynamicBatcher, QueueFull
+from services.prior.sampling.serving import (
     BatchOutcome,
     Prepared,
     answer,
@@ -65,8 +66,7 @@ from services.prior.serving import (
     trajectory_arrays,
 )
 from services.prior.tasks import TASKS, TaskTemplate
-from services.prior.trainings import TrainingConflict, TrainingsService
-from services.prior.web import mount_web, robot_router
+from services.prior.training.jobs import TrainingConflict, TrainingsService
 
 __all__ = ["create_app", "router"]
 
@@ -422,7 +422,7 @@ def create_app(settings: PriorSettings | None = None) -> FastAPI:
             clients.append(connect(settings.redis_url, settings.home))
         return bool(clients[0].ping())
 
-    from services.prior.worker import enable_jax_cache
+    from services.prior.batches.worker import enable_jax_cache
 
     enable_jax_cache(settings.compilation_cache)
     if settings.torch_threads:

@@ -2,7 +2,7 @@
 
 A batch's id is its task and a hash of its request and model, so the same request is the same
 batch (idempotent submit; a finished batch is an immutable artifact). While it runs, its rounds
-live in ``<home>/batches/.work/<id>/rounds/`` (``services.prior.rounds``); the job finishes by
+live in ``<home>/batches/.work/<id>/rounds/`` (``services.prior.batches.rounds``); the job finishes by
 committing ``<home>/batches/<id>/`` — ``manifest.json`` and the first ``count`` accepted
 trajectories in round order as ``trajectories/NNNNNN.npz`` — through the store's staging rename.
 """
@@ -24,10 +24,10 @@ from protos.jobs import JobState, JobStatus
 from protos.trajectory import RobotTrajectory
 from services.common.artifacts import ArtifactKind, ArtifactStore, atomic_write_json
 from services.common.queue import JobQueue
+from services.prior.api.model_registry import RegisteredModel
+from services.prior.batches.rounds import read_rounds, round_files
 from services.prior.config import QUEUE_KIND, PriorSettings
-from services.prior.filters import Filter
-from services.prior.models import RegisteredModel
-from services.prior.rounds import read_rounds, round_files
+from services.prior.filters.registry import Filter
 from services.prior.tasks import get_task
 
 __all__ = ["BatchesService", "batch_id", "work_dir"]

@@ -2,10 +2,10 @@
 
 Requests enter a bounded queue (full ⇒ :class:`QueueFull`, the route's 429). One dispatcher task
 takes the oldest waiting request, waits ``window_s`` for others, and gathers every waiting request
-with the same :class:`~services.prior.serving.BatchKey` (model, preset, length, guided) up to
+with the same :class:`~services.prior.sampling.serving.BatchKey` (model, preset, length, guided) up to
 ``max_samples`` rows; requests of other keys keep their place for the next pass. The pass itself
 (``serving.run_batch``) runs on one worker thread, so the event loop stays free and passes do not
-compete for the CPU. Each request's future gets its :class:`~services.prior.serving.BatchOutcome`.
+compete for the CPU. Each request's future gets its :class:`~services.prior.sampling.serving.BatchOutcome`.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
-from services.prior.serving import BatchOutcome, Prepared
+from services.prior.sampling.serving import BatchOutcome, Prepared
 
 __all__ = ["DynamicBatcher", "QueueFull"]
 

@@ -1,6 +1,6 @@
 """The prior on a GPU against the CPU, in one run: training steps/s and ``fast``-preset s/sample.
 
-``python -m services.prior.bench_device [--device cuda] [--quick]`` (or ``dreamctl bench
+``python -m services.prior.evaluation.bench_device [--device cuda] [--quick]`` (or ``dreamctl bench
 prior-device``) prints one JSON line per figure, each with the device arm (``ours``), the CPU arm on the
 same input (``reference``), their ``ratio`` (ours / reference) and the ``speedup`` over the CPU:
 
@@ -11,7 +11,7 @@ same input (``reference``), their ``ratio`` (ours / reference) and the ``speedup
 
 What it leaves out so that it runs on a machine with only torch (the GPU machine this project
 can use has no package index and a 64 MiB file budget): the text encoder (a fixed random
-embedding per prompt, :class:`~services.prior.text_encoder.FixedTextEncoder`, instead of MiniLM's
+embedding per prompt, :class:`~services.prior.model.text_encoder.FixedTextEncoder`, instead of MiniLM's
 weights) and real data (random 263-dim features; a step's cost does not depend on the values).
 The model is freshly initialised; sampling time does not depend on the weights. Without CUDA the
 device arm is the CPU (``device`` says which ran), so the script still runs as written.
@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 from protos.errors import InvalidInput
 
 if TYPE_CHECKING:  # pragma: no cover
-    from services.prior.data import MotionClip
+    from services.prior.training.data import MotionClip
 
 __all__ = ["add_arguments", "bench_sampling", "bench_training", "main", "run"]
 
@@ -42,7 +42,7 @@ _PROMPTS = ("a person punches with the right hand", "a person walks forward", "a
 def _clips(n: int, seed: int) -> list[MotionClip]:
     import numpy as np
 
-    from services.prior.data import MotionClip
+    from services.prior.training.data import MotionClip
 
     rng = np.random.default_rng(seed)
     return [
@@ -59,8 +59,8 @@ def bench_training(device: str, model: str, steps: int, batch_size: int, amp: bo
     """
     import numpy as np
 
-    from services.prior.text_encoder import FixedTextEncoder
-    from services.prior.train import TRAIN_PRESETS, train
+    from services.prior.model.text_encoder import FixedTextEncoder
+    from services.prior.training.loop import TRAIN_PRESETS, train
 
     clips = _clips(4 * batch_size, 0)
     mean, std = np.zeros(263, np.float32), np.ones(263, np.float32)
@@ -102,11 +102,11 @@ def bench_sampling(
     import torch
 
     from protos.embodiment import FEATURE_KEYPOINT_NAMES
-    from services.prior.guidance import PRESETS as GUIDANCE
-    from services.prior.model import PRESETS, ControlledMotionModel, ModelConfig
-    from services.prior.pipeline import PriorPipeline
-    from services.prior.schedule import CosineSchedule, ScheduleConfig
-    from services.prior.text_encoder import FixedTextEncoder
+    from services.prior.model.network import PRESETS, ControlledMotionModel, ModelConfig
+    from services.prior.model.schedule import CosineSchedule, ScheduleConfig
+    from services.prior.model.text_encoder import FixedTextEncoder
+    from services.prior.sampling.guidance import PRESETS as GUIDANCE
+    from services.prior.sampling.pipeline import PriorPipeline
 
     cfg = ModelConfig(**{**PRESETS[model].to_dict(), "text_dim": 384})
     torch.manual_seed(0)
@@ -164,7 +164,7 @@ def _line(
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The options (``python -m services.prior.bench_device`` and ``dreamctl bench prior-device``)."""
+    """The options (``python -m services.prior.evaluation.bench_device``, ``dreamctl bench prior-device``)."""
     p.add_argument("--device", default="auto", help="auto (cuda if available, else cpu), cpu, cuda, cuda:N")
     p.add_argument("--model", default="paper", help="model preset (default paper)")
     p.add_argument("--batch-size", type=int, default=64)
@@ -205,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Command-line entry (``python -m services.prior.bench_device``)."""
+    """Command-line entry (``python -m services.prior.evaluation.bench_device``)."""
     p = argparse.ArgumentParser(prog="bench_device", description=(__doc__ or "").splitlines()[0])
     add_arguments(p)
     try:

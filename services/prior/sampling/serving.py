@@ -38,9 +38,9 @@ from protos.embodiment import FEATURE_KEYPOINT_NAMES, FEATURE_KEYPOINTS, JOINT_N
 from protos.errors import InvalidInput
 from protos.motion import FEATURE_FPS
 from protos.trajectory import RobotTrajectory
-from services.prior.filters import Filter, FilterContext, FilterVerdict, all_passed
-from services.prior.guidance import PRESETS, Constraint, GuidancePreset, dense_hints
-from services.prior.pipeline import PriorPipeline
+from services.prior.filters.registry import Filter, FilterContext, FilterVerdict, all_passed
+from services.prior.sampling.guidance import PRESETS, Constraint, GuidancePreset, dense_hints
+from services.prior.sampling.pipeline import PriorPipeline
 
 __all__ = [
     "NEEDS_INSTANCE",
@@ -244,7 +244,7 @@ def run_batch(pipe: PriorPipeline, items: Sequence[Prepared]) -> list[BatchOutco
     The rows that want trajectories are F_post'ed with their request's constraints, then each
     request's trajectories are measured (robot constraint errors) and filtered.
     """
-    from services.prior.postprocess import features_to_trajectories
+    from services.prior.sampling.postprocess import features_to_trajectories
 
     started = time.perf_counter()
     key = items[0].key

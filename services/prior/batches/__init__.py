@@ -1,0 +1,1 @@
+"""Reference batches: rounds, batch jobs and their worker."""

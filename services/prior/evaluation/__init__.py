@@ -1,0 +1,1 @@
+"""Evaluation: metrics and reports, the embedding evaluator, the calibration baseline, benchmarks."""

@@ -1,0 +1,1 @@
+"""The one filter registry of generated trajectories, and the inverse-dynamics check."""

@@ -1,0 +1,1 @@
+"""The prior's network, diffusion schedule, checkpoints and text encoders."""

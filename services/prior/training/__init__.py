@@ -1,0 +1,1 @@
+"""Training the prior: the loop, its data, training jobs and their worker."""
