@@ -27,7 +27,10 @@ What the shell provides:
   ``RequireToken``;
 - every error as :class:`protos.api.ErrorBody`: 422 ``validation_error`` naming the first bad
   field, 422 ``invalid_input`` for :class:`protos.errors.InvalidInput`, HTTP exceptions with their
-  status, and 500 ``internal_error`` (traceback logged, never sent) for anything else.
+  status, 503 ``unavailable`` with ``Retry-After`` while Redis is unreachable (a
+  ``redis.ConnectionError`` or ``redis.TimeoutError`` from a route; ``/healthz`` answers 503
+  with ``Retry-After`` too), and 500 ``internal_error`` (traceback logged, never sent) for
+  anything else.
 
 The factory does not configure logging; the entry point calls
 :func:`services.common.logging.setup_logging` and runs uvicorn with ``log_config=None``.
@@ -43,6 +46,7 @@ from collections.abc import Awaitable, Callable, Sequence
 from http import HTTPStatus
 from typing import Annotated, Any, TypeVar
 
+import redis.exceptions
 from fastapi import APIRouter, Depends, FastAPI, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
@@ -118,7 +122,7 @@ Readiness = Callable[[], bool | Awaitable[bool]]
 
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     status: {"model": ErrorBody, "description": HTTPStatus(status).phrase}
-    for status in (400, 401, 404, 413, 422, 500)
+    for status in (400, 401, 404, 413, 422, 500, 503)
 }
 """OpenAPI ``responses`` for the errors every ``/v1`` route can return."""
 
@@ -150,6 +154,20 @@ async def _on_validation_error(request: Request, exc: Exception) -> Response:
 async def _on_invalid_input(request: Request, exc: Exception) -> Response:
     assert isinstance(exc, InvalidInput)
     return error_response(422, str(exc), code="invalid_input", field=exc.field)
+
+
+RETRY_AFTER_S = 2
+"""``Retry-After`` of a 503 while Redis is unreachable, s: ``dreamctl up`` restarts a dead embedded
+Redis after its 1 s back-off (``SupervisorOptions.backoff_s``) and it answers within about a second."""
+
+REDIS_OUTAGE: tuple[type[Exception], ...] = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)
+"""Exceptions that mean Redis is unreachable (``BusyLoadingError``, an AOF replay, is a ConnectionError)."""
+
+
+async def _on_redis_outage(request: Request, exc: Exception) -> Response:
+    logger.warning("%s %s: redis unreachable (%s); answering 503", request.method, request.url.path, exc)
+    message = f"the job store (Redis) is unreachable; retry in {RETRY_AFTER_S} s"
+    return error_response(503, message, code="unavailable", headers={"Retry-After": str(RETRY_AFTER_S)})
 
 
 async def _on_http_exception(request: Request, exc: Exception) -> Response:
@@ -271,12 +289,15 @@ def create_app(
     app.add_exception_handler(RequestValidationError, _on_validation_error)
     app.add_exception_handler(InvalidInput, _on_invalid_input)
     app.add_exception_handler(HTTPException, _on_http_exception)
+    for outage in REDIS_OUTAGE:
+        app.add_exception_handler(outage, _on_redis_outage)
 
     @app.get("/healthz", response_model=Health, tags=["ops"], responses={503: {"model": Health}})
     async def healthz() -> Response:
         ready = readiness is None or await _is_ready(name, readiness)
         body = Health(status="ok" if ready else "unavailable", service=name)
-        return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
+        headers = None if ready else {"Retry-After": str(RETRY_AFTER_S)}
+        return JSONResponse(body.model_dump(), status_code=200 if ready else 503, headers=headers)
 
     @app.get("/metrics", tags=["ops"], response_class=Response)
     async def metrics() -> Response:

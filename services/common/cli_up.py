@@ -24,6 +24,10 @@ finished checkpoint in ``<home>/checkpoints`` is served by id without a restart.
 All share ``DREAMCTL_HOME``, hence one embedded Redis (started here first) and one artifact store;
 the gateway and the simulated robot meet over Zenoh on loopback (multicast scouting off).
 A service whose command this build does not have is listed as skipped, with the reason.
+
+Without ``REDIS_URL`` the embedded Redis is one of the supervised children (``redis``, started and
+answering before the others, stopped after them): restarted when it dies, from its AOF, so no
+queued job is lost; meanwhile the APIs answer 503 with ``Retry-After`` and workers wait for it.
 """
 
 from __future__ import annotations
@@ -32,11 +36,17 @@ import argparse
 import os
 import signal
 import sys
+import threading
+import time
 from dataclasses import replace
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 from protos.errors import InvalidInput
+
+if TYPE_CHECKING:
+    from services.common.supervisor import Supervisor
 
 __all__ = ["PORTS", "plan", "ports_from", "register"]
 
@@ -153,9 +163,6 @@ def plan(args: argparse.Namespace, home: Path) -> tuple[list, list[tuple[str, st
 
 
 def _up(args: argparse.Namespace) -> int:
-    import redis
-
-    from services.common.redis_server import connect, embedded_url, ensure_embedded, stop_embedded
     from services.common.settings import CommonSettings, load_settings
     from services.common.supervisor import Supervisor
 
@@ -171,17 +178,13 @@ def _up(args: argparse.Namespace) -> int:
         for s in specs:
             print(f"{s.name:18s} dreamctl {' '.join(s.argv)}" + (f"   {s.url}" if s.url else ""))
         return 0
-    own_redis = False
-    if not settings.redis_url:
-        try:
-            connect(embedded_url(home), home).ping()
-        except (redis.exceptions.ConnectionError, OSError):  # not running: we start it
-            own_redis = True
-        print(f"redis     {ensure_embedded(home)}", flush=True)
     log_dir = home / "logs" / "up"
+    redis_sup = None if settings.redis_url else _supervise_redis(home, log_dir, env)
     sup = Supervisor(specs, log_dir, env=env)
+    stopping = threading.Event()
 
     def _stop(signum: int, frame: FrameType | None) -> None:
+        stopping.set()
         sup.request_stop()
 
     signal.signal(signal.SIGINT, _stop)
@@ -192,10 +195,51 @@ def _up(args: argparse.Namespace) -> int:
         state = "NOT HEALTHY" if s.name in late else "up"
         print(f"{s.name:18s} {state:11s} {s.url or ''}", flush=True)
     print(f"logs in {log_dir}; Ctrl-C stops everything", flush=True)
-    sup.run_forever()
+    while not stopping.wait(sup.options.poll_s):
+        if redis_sup is not None:
+            redis_sup.poll()
+        sup.poll()
     print("stopping…", file=sys.stderr, flush=True)
-    codes = sup.stop()
-    if own_redis:  # started by us: stop it too (its AOF keeps every queued job for next time)
-        stop_embedded(home)
+    codes = sup.stop()  # workers give their jobs back to Redis first, so it stops last
+    if redis_sup is not None:
+        from services.common.redis_server import clear_supervised
+
+        codes |= redis_sup.stop()  # SIGTERM: it saves; its AOF keeps every queued job for next time
+        clear_supervised(home)
     print(f"stopped {len(codes)} processes", flush=True)
     return 0
+
+
+def _supervise_redis(home: Path, log_dir: Path, env: dict[str, str]) -> Supervisor | None:
+    """Run the embedded Redis of ``home`` as a supervised child (restarted when it dies).
+
+    A server already running as a daemon (started by an earlier command) is stopped first (it
+    saves) and taken over; one that another ``dreamctl up`` supervises is left to it (None).
+    """
+    from services.common.redis_server import (
+        START_TIMEOUT_S,
+        answers,
+        embedded_url,
+        server_command,
+        stop_embedded,
+        supervised,
+    )
+    from services.common.supervisor import ServiceSpec, Supervisor
+
+    if supervised(home):
+        print(f"redis     {embedded_url(home)} (supervised by another dreamctl up)", flush=True)
+        return None
+    if stop_embedded(home):
+        print("redis     stopped the running embedded server to supervise it", flush=True)
+    command = tuple(server_command(home, os.getpid()))
+    sup = Supervisor([ServiceSpec("redis", ("redis-server",), command=command)], log_dir, env=env)
+    sup.start()
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while not answers(home):
+        if time.monotonic() > deadline:
+            sup.stop()
+            raise RuntimeError(f"embedded redis did not answer within {START_TIMEOUT_S} s; see {log_dir}")
+        sup.poll()
+        time.sleep(0.05)
+    print(f"redis     {embedded_url(home)} (supervised: restarted when it dies)", flush=True)
+    return sup

@@ -14,12 +14,21 @@ entry to itself (``XCLAIM … JUSTID``, only while it still owns it), so a live 
 never stolen. An attempt that raises is re-queued at once as a new entry; an attempt whose worker
 died is retried when re-claimed. Both count against ``max_attempts``; the last one dead-letters the
 job. Acknowledged entries are deleted, so the stream holds only the backlog.
+
+Neither an outage nor a stop uses an attempt. A worker rides out a Redis outage (retries with a
+back-off; progress reports are dropped meanwhile), and re-claims stale entries only once Redis
+has been reachable for ``claim_idle_ms`` (server uptime and its own view), so an owner that kept
+working heartbeats its entry again first. A handler that fails because Redis is unreachable, or
+returns after ``ctx.cancelled()`` told it the worker is stopping, has its job given back
+(``RELEASE``: re-queued as a new entry, the attempt un-counted); :func:`run_until_signalled`
+releases what is still running ``STOP_GRACE_S`` after SIGTERM and exits.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import re
 import signal
@@ -45,7 +54,16 @@ from protos.jobs import (
 )
 from services.common import queue_scripts as lua
 
-__all__ = ["GROUP", "JobContext", "JobHandler", "JobQueue", "Worker", "run_until_signalled"]
+__all__ = [
+    "GROUP",
+    "OUTAGE_ERRORS",
+    "STOP_GRACE_S",
+    "JobContext",
+    "JobHandler",
+    "JobQueue",
+    "Worker",
+    "run_until_signalled",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -60,6 +78,24 @@ _SUBSCRIBE_TRIES = 10
 
 _ERROR_MAX_CHARS = 4000
 """Longest error text stored; longer messages are cut (the full traceback is in the worker log)."""
+
+
+OUTAGE_ERRORS: tuple[type[Exception], ...] = (redis.ConnectionError, redis.TimeoutError)
+"""What a Redis outage raises (``BusyLoadingError``, a server replaying its AOF, is a ``ConnectionError``)."""
+
+RETRY_MIN_S = 0.1
+"""First wait before retrying Redis after an outage error; doubles up to :data:`RETRY_MAX_S`."""
+
+RETRY_MAX_S = 2.0
+"""Longest wait between retries while Redis is unreachable (bounds the recovery delay)."""
+
+STOP_GRACE_S = 3.0
+"""How long :func:`run_until_signalled` lets running handlers finish after SIGTERM before it gives
+their jobs back and exits: with the release (bounded by :data:`RELEASE_TIMEOUT_S`) a worker exits
+within 5 s of SIGTERM (issue 13)."""
+
+RELEASE_TIMEOUT_S = 1.0
+"""Longest wait for the releases of unfinished jobs on a forced exit."""
 
 
 def _text(value: Any) -> str:
@@ -156,11 +192,14 @@ class JobQueue:
         self._index = f"{self.stream}:index"
         self._channel = f"{prefix}:events:{kind}"
         scripts = {"submit": lua.SUBMIT, "start": lua.START, "succeed": lua.SUCCEED, "fail": lua.FAIL}
-        scripts |= {"progress": lua.PROGRESS, "cancel": lua.CANCEL}
+        scripts |= {"progress": lua.PROGRESS, "cancel": lua.CANCEL, "release": lua.RELEASE}
         self._scripts = {name: client.register_script(lua.PRELUDE + src) for name, src in scripts.items()}
         self._heartbeat = client.register_script(lua.HEARTBEAT)
         self._reclaim = client.register_script(lua.RECLAIM)
-        self.ensure_group()
+        try:
+            self.ensure_group()
+        except OUTAGE_ERRORS as exc:  # a service starts during an outage; workers create it later
+            logger.warning("%s queue: redis unreachable (%s); the consumer group is created later", kind, exc)
 
     def ensure_group(self) -> None:
         """Create the stream and its consumer group if missing (from the start, so nothing is skipped)."""
@@ -334,9 +373,20 @@ JobHandler = Callable[[JobState, "JobContext"], Mapping[str, Any]]
 
 
 class JobContext:
-    """What a running handler can do besides its work: report progress, check for cancellation."""
+    """What a running handler can do besides its work: report progress, check for cancellation.
 
-    def __init__(self, queue: JobQueue, job: JobState, consumer: str, owned: threading.Event) -> None:
+    Both stay quiet through a Redis outage: a progress report that cannot be sent is dropped
+    (the next one carries the news), and a cancellation that cannot be read is not assumed.
+    """
+
+    def __init__(
+        self,
+        queue: JobQueue,
+        job: JobState,
+        consumer: str,
+        owned: threading.Event,
+        stopping: threading.Event | None = None,
+    ) -> None:
         self.queue = queue
         """Queue the job came from."""
         self.job_id = job.id
@@ -346,6 +396,9 @@ class JobContext:
         self.consumer = consumer
         """Name of the worker running it."""
         self._owned = owned
+        self._stopping = stopping or threading.Event()
+        self.stop_seen = False
+        """Whether :meth:`cancelled` told the handler to stop because the worker is stopping."""
 
     def progress(self, fraction: float, message: str = "") -> None:
         """Record progress of this attempt and publish an event (ignored once the attempt is stale).
@@ -356,17 +409,42 @@ class JobContext:
         """
         if not 0.0 <= fraction <= 1.0:
             raise InvalidInput("fraction", f"must be in [0, 1], got {fraction}")
-        self.queue._call("progress", self.job_id, self.attempt, repr(float(fraction)), message)
+        try:
+            self.queue._call("progress", self.job_id, self.attempt, repr(float(fraction)), message)
+        except OUTAGE_ERRORS as exc:
+            logger.warning(
+                "%s job %s: progress not recorded, redis unreachable (%s)", self.queue.kind, self.job_id, exc
+            )
 
     def cancelled(self) -> bool:
-        """Whether to stop: the job was cancelled, or this attempt was taken over (one round trip)."""
-        status, attempts = self.queue.redis.hmget(self.queue._key_prefix + self.job_id, "status", "attempts")
+        """Whether to stop: the job was cancelled, this attempt was taken over, or the worker is stopping.
+
+        A handler that stops because the worker is stopping (SIGTERM) should save what it has
+        (a checkpoint, the rounds done) and return; the worker then gives the job back to the
+        queue without counting the attempt (:attr:`stop_seen`). One round trip to Redis.
+        """
+        if self._stopping.is_set():
+            self.stop_seen = True
+            return True
+        try:
+            status, attempts = self.queue.redis.hmget(
+                self.queue._key_prefix + self.job_id, "status", "attempts"
+            )
+        except OUTAGE_ERRORS:
+            return not self._owned.is_set()  # unknown: keep going unless the heartbeat lost the entry
         current = status is not None and _text(status) == "running" and int(attempts or 0) == self.attempt
         return not (current and self._owned.is_set())
 
 
 class Worker:
     """Takes jobs of one kind from a :class:`JobQueue` and runs ``handler`` on them, one at a time.
+
+    Redis outages are ridden out: every call is retried with a back-off (:data:`RETRY_MIN_S` to
+    :data:`RETRY_MAX_S`); a handler that raises an outage error, or stops because the worker is
+    stopping, has its job given back to the queue without counting the attempt (``RELEASE``);
+    and stale entries are re-claimed only once Redis has been reachable for ``claim_idle_ms``
+    (both the server's uptime and this worker's own view), so a worker that lost Redis but kept
+    running has the time to heartbeat its entry again before anyone takes it over.
 
     Args:
         queue: the queue to serve.
@@ -402,6 +480,13 @@ class Worker:
         """Read timeout, in ms."""
         self.permanent_errors = permanent_errors
         """Exceptions that are not retried."""
+        self.stopping = threading.Event()
+        """Set to stop: ``run`` returns after the current job; a running handler sees ``ctx.cancelled()``."""
+        self._joined = False
+        self._up_since: float | None = -math.inf  # when Redis answered again after our last error
+
+        self._current: tuple[str, JobState] | None = None
+        self._current_lock = threading.Lock()
 
     def run(self, stop_event: threading.Event | None = None, max_jobs: int | None = None) -> int:
         """Run jobs until ``stop_event`` is set or ``max_jobs`` handlers have run; survives Redis outages.
@@ -409,18 +494,25 @@ class Worker:
         Returns:
             Number of handler runs.
         """
-        self.queue.ensure_group()
-        self.queue.redis.xgroup_createconsumer(self.queue.stream, GROUP, self.consumer)  # visible in stats
-        done = 0
+        if stop_event is not None:
+            self.stopping = stop_event
+        done, wait_s = 0, RETRY_MIN_S
         try:
-            while not (stop_event is not None and stop_event.is_set()) and (
-                max_jobs is None or done < max_jobs
-            ):
+            while not self.stopping.is_set() and (max_jobs is None or done < max_jobs):
                 try:
+                    if not self._joined:
+                        self.queue.ensure_group()
+                        self.queue.redis.xgroup_createconsumer(self.queue.stream, GROUP, self.consumer)
+                        self._joined = True  # visible in stats
                     done += self.run_once() is not None
-                except redis.ConnectionError as exc:
-                    logger.warning("worker %s: redis unreachable (%s); retrying in 1 s", self.consumer, exc)
-                    (stop_event or threading.Event()).wait(1.0)
+                    wait_s = RETRY_MIN_S
+                except OUTAGE_ERRORS as exc:
+                    self._outage()
+                    logger.warning(
+                        "worker %s: redis unreachable (%s); retrying in %.1f s", self.consumer, exc, wait_s
+                    )
+                    self.stopping.wait(wait_s)
+                    wait_s = min(2 * wait_s, RETRY_MAX_S)
         finally:
             self.close()
         return done
@@ -433,7 +525,9 @@ class Worker:
         """
         q = self.queue
         try:
-            claimed = q._reclaim(keys=[q.stream], args=[GROUP, self.consumer, q.claim_idle_ms, 1])
+            claimed = None
+            if self._may_reclaim():
+                claimed = q._reclaim(keys=[q.stream], args=[GROUP, self.consumer, q.claim_idle_ms, 1])
             entry = (_text(claimed[0][0]), _text(claimed[0][1])) if claimed else self._read(block_ms)
         except redis.ResponseError as exc:
             if "NOGROUP" not in str(exc):
@@ -443,6 +537,9 @@ class Worker:
         if entry is None:
             return None
         msg_id, job_id = entry
+        if self.stopping.is_set():  # delivered as we were told to stop: give it back unstarted
+            self._settle("release", job_id, msg_id, 0, "worker stopping; not started")
+            return None
         reply = q._call("start", job_id, msg_id, self.consumer)
         if _text(reply[0]) != "run":
             logger.info("%s job %s: %s, not run", q.kind, job_id, _text(reply[0]))
@@ -454,25 +551,63 @@ class Worker:
         beat = threading.Thread(target=self._beat, args=(msg_id, job, owned, stop), daemon=True)
         beat.start()
         error: BaseException | None = None
+        ctx = JobContext(q, job, self.consumer, owned, self.stopping)
+        with self._current_lock:
+            self._current = (msg_id, job)
         try:
-            result = self.handler(job, JobContext(q, job, self.consumer, owned))
+            result = self.handler(job, ctx)
             if not isinstance(result, Mapping):
                 raise TypeError(f"handler returned {type(result).__name__}, not a dict")
             text = json.dumps(dict(result), allow_nan=False)
         except Exception as exc:
             error = exc
-            logger.exception("%s job %s attempt %d failed", q.kind, job_id, job.attempts)
+            if not isinstance(exc, OUTAGE_ERRORS):
+                logger.exception("%s job %s attempt %d failed", q.kind, job_id, job.attempts)
         finally:
             stop.set()
             beat.join()
-        if error is None:
-            q._call("succeed", job_id, msg_id, job.attempts, text)
-        else:
-            permanent = "1" if isinstance(error, self.permanent_errors) else "0"
-            message = f"{type(error).__name__}: {error}"[:_ERROR_MAX_CHARS]
-            outcome = q._call("fail", job_id, msg_id, job.attempts, message, permanent)
-            logger.info("%s job %s attempt %d: %s", q.kind, job_id, job.attempts, _text(outcome))
+        try:
+            if ctx.stop_seen or isinstance(error, OUTAGE_ERRORS):
+                why = "worker stopping" if ctx.stop_seen else f"redis unreachable: {error}"
+                released = self._settle("release", job_id, msg_id, job.attempts, f"released ({why})")
+                logger.info(
+                    "%s job %s attempt %d: given back (%s): %s", q.kind, job_id, job.attempts, why, released
+                )
+            elif error is None:
+                self._settle("succeed", job_id, msg_id, job.attempts, text)
+            else:
+                permanent = "1" if isinstance(error, self.permanent_errors) else "0"
+                message = f"{type(error).__name__}: {error}"[:_ERROR_MAX_CHARS]
+                outcome = self._settle("fail", job_id, msg_id, job.attempts, message, permanent)
+                logger.info("%s job %s attempt %d: %s", q.kind, job_id, job.attempts, _text(outcome))
+        finally:
+            with self._current_lock:
+                self._current = None
         return job_id
+
+    def release_current(self, reason: str = "worker stopping") -> bool:
+        """Give the running job back to the queue without counting its attempt (thread-safe, one try).
+
+        For a forced exit (:func:`run_until_signalled` after its grace period): the handler's late
+        result, if any, is then refused as stale.
+
+        Returns:
+            True if a job was released.
+        """
+        with self._current_lock:
+            current = self._current
+        if current is None:
+            return False
+        msg_id, job = current
+        try:
+            ok = bool(self.queue._call("release", job.id, msg_id, job.attempts, f"released ({reason})"))
+        except redis.RedisError as exc:
+            logger.warning(
+                "%s job %s: could not release (%s); it is re-claimed later", self.queue.kind, job.id, exc
+            )
+            return False
+        logger.info("%s job %s attempt %d: released (%s)", self.queue.kind, job.id, job.attempts, reason)
+        return ok
 
     def close(self) -> None:
         """Remove this consumer from the group if it holds no entries."""
@@ -482,6 +617,50 @@ class Worker:
                 q.redis.xgroup_delconsumer(q.stream, GROUP, self.consumer)
         except redis.RedisError as exc:
             logger.warning("worker %s: could not leave the group: %s", self.consumer, exc)
+
+    def _outage(self) -> None:
+        """Note that Redis just failed us: re-claiming waits until it has answered for ``claim_idle_ms``."""
+        self._up_since = None
+
+    def _may_reclaim(self) -> bool:
+        """Whether stale entries may be taken over now (module doc: outages do not burn attempts).
+
+        Only once Redis has been reachable for ``claim_idle_ms``: the server up that long (a
+        restarted server reloads entries whose idle time ran on through the outage), and this
+        worker connected that long since its last error (a network cut hides a live owner too).
+        """
+        idle_s = self.queue.claim_idle_ms / 1000
+        now = time.monotonic()
+        uptime_s = float(cast(Any, self.queue.redis.info("server"))["uptime_in_seconds"])
+        if self._up_since is None:  # the first answer since our last error
+            self._up_since = now
+        return uptime_s >= idle_s and now - self._up_since >= idle_s
+
+    def _settle(self, script: str, job_id: str, *args: Any) -> Any:
+        """Run a final job-state script, retrying through an outage until it lands or we are stopping.
+
+        An attempt whose outcome could not be written stays pending: the heartbeat has stopped, so
+        it is re-claimed (and run again) once Redis is back for ``claim_idle_ms``.
+        """
+        wait_s = RETRY_MIN_S
+        while True:
+            try:
+                return self.queue._call(script, job_id, *args)
+            except OUTAGE_ERRORS as exc:
+                self._outage()
+                if self.stopping.is_set() and script != "release":
+                    raise
+                logger.warning(
+                    "%s job %s: cannot record %s, redis unreachable (%s); retrying in %.1f s",
+                    self.queue.kind,
+                    job_id,
+                    script,
+                    exc,
+                    wait_s,
+                )
+                if self.stopping.wait(wait_s) and script == "release":
+                    raise
+                wait_s = min(2 * wait_s, RETRY_MAX_S)
 
     def _read(self, block_ms: int | None) -> tuple[str, str] | None:
         """Read one new entry for this consumer; ``(entry id, job id)`` or None."""
@@ -515,16 +694,57 @@ class Worker:
 
 
 def run_until_signalled(
-    worker: Worker, signals: Sequence[signal.Signals] = (signal.SIGTERM, signal.SIGINT)
+    workers: Worker | Sequence[Worker],
+    signals: Sequence[signal.Signals] = (signal.SIGTERM, signal.SIGINT),
+    grace_s: float = STOP_GRACE_S,
 ) -> int:
-    """Run ``worker`` until one of ``signals`` arrives, then finish the current job and return.
+    """Run ``workers`` (each on its own thread) until one of ``signals``; then stop within ``grace_s``.
+
+    On the signal every worker stops taking jobs and every running handler sees
+    ``ctx.cancelled()``: one that saves its state and returns has its job given back to the queue
+    with the attempt uncounted. A handler still running after ``grace_s`` has its job released
+    the same way (:meth:`Worker.release_current`), and the process exits at once (``os._exit(0)``)
+    so that a long unit (a retargeting solve, a sampling round) never holds up a shutdown.
 
     Call from the main thread (signal handlers are process-wide). Returns the number of handler runs.
     """
+    pool = [workers] if isinstance(workers, Worker) else list(workers)
     stop = threading.Event()
+    for w in pool:
+        w.stopping = stop
+    counts = [0] * len(pool)
+
+    def serve(k: int) -> None:
+        counts[k] = pool[k].run(stop_event=stop)
+
     previous = {sig: signal.signal(sig, lambda _signum, _frame: stop.set()) for sig in signals}
+    threads = [
+        threading.Thread(target=serve, args=(k,), name=f"worker-{k}", daemon=True) for k in range(len(pool))
+    ]
     try:
-        return worker.run(stop_event=stop)
+        for t in threads:
+            t.start()
+        while any(t.is_alive() for t in threads) and not stop.wait(0.2):
+            pass
+        deadline = time.monotonic() + grace_s
+        for t in threads:
+            t.join(timeout=max(0.0, deadline - time.monotonic()))
+        if any(t.is_alive() for t in threads):
+            _force_exit(pool, grace_s)
+        return sum(counts)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def _force_exit(pool: Sequence[Worker], grace_s: float) -> None:
+    """Release the jobs still running after the grace period (bounded) and exit the process now."""
+    logger.warning("handlers still running %.1f s after the stop signal; releasing their jobs", grace_s)
+    releasers = [threading.Thread(target=w.release_current, daemon=True) for w in pool]
+    for t in releasers:
+        t.start()
+    deadline = time.monotonic() + RELEASE_TIMEOUT_S
+    for t in releasers:
+        t.join(timeout=max(0.0, deadline - time.monotonic()))
+    logging.shutdown()
+    os._exit(0)

@@ -7,7 +7,18 @@ dead-letter stream). KEYS and ARGV layouts are given above each script.
 
 from __future__ import annotations
 
-__all__ = ["CANCEL", "FAIL", "HEARTBEAT", "PRELUDE", "PROGRESS", "RECLAIM", "START", "SUBMIT", "SUCCEED"]
+__all__ = [
+    "CANCEL",
+    "FAIL",
+    "HEARTBEAT",
+    "PRELUDE",
+    "PROGRESS",
+    "RECLAIM",
+    "RELEASE",
+    "START",
+    "SUBMIT",
+    "SUCCEED",
+]
 
 # KEYS: job hash, counts, stream, dead stream, index.  ARGV: event channel, group, now, ...
 PRELUDE = """
@@ -66,18 +77,23 @@ move(st, 'running'); emit()
 return {'run', redis.call('HGETALL', job)}
 """
 
+# ARGV[4..6]: entry id, attempt, result.  A stale attempt (released, re-claimed) is refused.
 SUCCEED = """
 local msg = ARGV[4]
-if redis.call('HGET', job, 'status') ~= 'running' then settle(msg); return 0 end
+local st, cur = unpack(redis.call('HMGET', job, 'status', 'msg'))
+if st ~= 'running' or cur ~= msg then settle(msg); return 0 end
 redis.call('HSET', job, 'result', ARGV[6], 'progress', 1, 'finished_at', now)
 move('running', 'succeeded'); ack(msg); emit()
 return 1
 """
 
+# ARGV[4..7]: entry id, attempt, error, permanent ('1' or '0').
 FAIL = """
 local msg = ARGV[4]
-local st, attempts, maxa = unpack(redis.call('HMGET', job, 'status', 'attempts', 'max_attempts'))
-if st ~= 'running' or tonumber(attempts) ~= tonumber(ARGV[5]) then settle(msg); return 'stale' end
+local st, attempts, maxa, cur = unpack(redis.call('HMGET', job, 'status', 'attempts', 'max_attempts', 'msg'))
+if st ~= 'running' or cur ~= msg or tonumber(attempts) ~= tonumber(ARGV[5]) then
+  settle(msg); return 'stale'
+end
 if ARGV[7] == '1' then
   redis.call('HSET', job, 'error', ARGV[6], 'finished_at', now)
   move(st, 'failed'); ack(msg); emit()
@@ -88,6 +104,24 @@ local new = redis.call('XADD', stream, '*', 'job', redis.call('HGET', job, 'id')
 redis.call('HSET', job, 'error', ARGV[6], 'msg', new)
 move(st, 'queued'); ack(msg); emit()
 return 'retry'
+"""
+
+# ARGV[4..7]: entry id, attempt, reason.  Give a delivered entry back without using an attempt: the
+# worker is stopping (SIGTERM) or lost Redis mid-job. A running attempt is un-counted and re-queued
+# as a new entry; a delivered but not yet started entry is re-queued as is.
+RELEASE = """
+local msg = ARGV[4]
+local st, cur, attempts = unpack(redis.call('HMGET', job, 'status', 'msg', 'attempts'))
+if cur ~= msg or (st ~= 'queued' and st ~= 'running') then settle(msg); return 0 end
+if st == 'running' and tonumber(attempts) ~= tonumber(ARGV[5]) then return 0 end
+local new = redis.call('XADD', stream, '*', 'job', redis.call('HGET', job, 'id'))
+redis.call('HSET', job, 'msg', new)
+if st == 'running' then
+  redis.call('HSET', job, 'attempts', tonumber(attempts) - 1, 'message', ARGV[6])
+  move(st, 'queued')
+end
+ack(msg); emit()
+return 1
 """
 
 PROGRESS = """

@@ -11,7 +11,15 @@ only on a unix socket (no TCP port) with mode 0700, and keeps its files in ``hom
 ``redis.log``      its log
 ``redis.lock``     ``flock`` lock held while checking for / starting a server
 ``appendonly.aof`` ``dump.rdb``: persistence, so jobs survive a restart
+``supervisor.pid`` while ``dreamctl up`` runs the server in the foreground and restarts it
+                   when it dies (:func:`server_command`): pid of the supervisor
 =================  ==========================================================
+
+Persistence is the AOF with ``appendfsync everysec``: Redis writes each command to the AOF before
+it replies, so a killed server (SIGKILL, OOM) loses nothing it acknowledged; only a crash of the
+machine can lose the last second. While a supervisor owns the server, :func:`ensure_embedded`
+never starts a second one: a client made during an outage connects once the supervisor has
+restarted it (commands meanwhile raise ``redis.ConnectionError``, which the APIs answer with 503).
 """
 
 from __future__ import annotations
@@ -27,17 +35,22 @@ from collections.abc import Callable
 from pathlib import Path
 
 import redis
-from redis.backoff import NoBackoff
+from redis.backoff import ExponentialBackoff, NoBackoff
 from redis.retry import Retry
 
 __all__ = [
+    "RedisUnavailable",
+    "answers",
+    "clear_supervised",
     "connect",
     "embedded_url",
     "ensure_embedded",
     "redis_dir",
     "redis_executable",
+    "server_command",
     "socket_path",
     "stop_embedded",
+    "supervised",
 ]
 
 logger = logging.getLogger(__name__)
@@ -50,6 +63,17 @@ START_TIMEOUT_S = 15.0
 
 _POLL_S = 0.02
 """Polling period while waiting for a server to come up or go away."""
+
+CLIENT_RETRIES = 3
+"""Retries of a failed command on a new connection (redis-py ``Retry``) before it raises."""
+
+CLIENT_BACKOFF_S = (0.05, 0.5)
+"""Base and cap of the exponential back-off between those retries, s: a dead server is reported
+within about a second (a 503 from an API, a retry in a worker) instead of redis-py's default ~10 s."""
+
+
+class RedisUnavailable(redis.ConnectionError, RuntimeError):
+    """The embedded server did not come up (a ``redis.ConnectionError``: APIs answer it with 503)."""
 
 
 def redis_dir(home: Path) -> Path:
@@ -107,9 +131,9 @@ def connect(redis_url: str | None, home: Path, *, timeout_s: float = START_TIMEO
         A client (responses as ``bytes``). A URL client connects lazily; the embedded one has
         answered PING.
     """
-    if redis_url:
-        return redis.Redis.from_url(redis_url)
-    return redis.Redis.from_url(ensure_embedded(home, timeout_s=timeout_s))
+    retry = Retry(ExponentialBackoff(cap=CLIENT_BACKOFF_S[1], base=CLIENT_BACKOFF_S[0]), CLIENT_RETRIES)
+    url = redis_url or ensure_embedded(home, timeout_s=timeout_s)
+    return redis.Redis.from_url(url, retry=retry)
 
 
 def ensure_embedded(home: Path, *, timeout_s: float = START_TIMEOUT_S) -> str:
@@ -122,11 +146,14 @@ def ensure_embedded(home: Path, *, timeout_s: float = START_TIMEOUT_S) -> str:
     Returns:
         Its URL, as :func:`embedded_url`.
 
+    While ``dreamctl up`` supervises the server (``supervisor.pid`` names a live process) nothing
+    is started here and the URL is returned at once, even if the server is down for a restart.
+
     Raises:
-        RuntimeError: if the server does not come up; the message quotes the end of its log.
+        RedisUnavailable: if the server does not come up; the message quotes the end of its log.
     """
     sock = socket_path(home)
-    if _ping(sock):
+    if _ping(sock) or supervised(home):
         return embedded_url(home)
     directory = redis_dir(home)
     directory.mkdir(mode=0o700, parents=True, exist_ok=True)
@@ -172,14 +199,68 @@ def stop_embedded(home: Path, *, timeout_s: float = START_TIMEOUT_S) -> bool:
     return True
 
 
+def server_command(home: Path, supervisor_pid: int) -> list[str]:
+    """The command that runs the embedded server of ``home`` in the foreground, for a supervisor.
+
+    Writes ``redis.conf`` (not daemonised) and ``supervisor.pid`` (so that no client process starts
+    a server of its own while this one is restarted); :func:`clear_supervised` removes the mark.
+
+    Args:
+        home: ``DREAMCTL_HOME``.
+        supervisor_pid: pid of the supervising process (``dreamctl up``).
+
+    Returns:
+        ``[redis-server, redis.conf]``.
+    """
+    directory = redis_dir(home)
+    directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+    conf = _write_conf(directory, socket_path(home), daemonize=False)
+    (directory / "supervisor.pid").write_text(f"{supervisor_pid}\n")
+    return [redis_executable(), str(conf)]
+
+
+def clear_supervised(home: Path) -> None:
+    """Remove the ``supervisor.pid`` mark of :func:`server_command`."""
+    (redis_dir(home) / "supervisor.pid").unlink(missing_ok=True)
+
+
+def answers(home: Path) -> bool:
+    """Whether the embedded server of ``home`` answers PING now."""
+    return _ping(socket_path(home))
+
+
+def supervised(home: Path) -> bool:
+    """Whether a live supervisor owns the embedded server of ``home``."""
+    pid = _read_pid(redis_dir(home) / "supervisor.pid")
+    if pid is None:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def _start(directory: Path, sock: Path) -> None:
     """Write ``redis.conf`` and start a daemonised redis-server with it."""
+    conf = _write_conf(directory, sock, daemonize=True)
+    exe = redis_executable()
+    logger.info("starting embedded redis %s on %s", exe, sock)
+    proc = subprocess.run([exe, str(conf)], capture_output=True, text=True, timeout=30, check=False)
+    if proc.returncode != 0:  # config errors are reported before it daemonises
+        raise RuntimeError(f"redis-server failed (exit {proc.returncode}): {proc.stdout}{proc.stderr}")
+
+
+def _write_conf(directory: Path, sock: Path, *, daemonize: bool) -> Path:
+    """Write ``redis.conf``: unix socket only, AOF (module doc); returns its path."""
     conf = directory / "redis.conf"
     settings = {
         "port": "0",
         "unixsocket": str(sock),
         "unixsocketperm": "700",
-        "daemonize": "yes",
+        "daemonize": "yes" if daemonize else "no",
         "pidfile": str(directory / "redis.pid"),
         "logfile": str(directory / "redis.log"),
         "dir": str(directory),
@@ -189,11 +270,7 @@ def _start(directory: Path, sock: Path) -> None:
     lines = [f"{key} {_quote(value)}" for key, value in settings.items()]
     lines += ["save 900 1", "save 300 10", "save 60 10000"]
     conf.write_text("\n".join(lines) + "\n")
-    exe = redis_executable()
-    logger.info("starting embedded redis %s on %s", exe, sock)
-    proc = subprocess.run([exe, str(conf)], capture_output=True, text=True, timeout=30, check=False)
-    if proc.returncode != 0:  # config errors are reported before it daemonises
-        raise RuntimeError(f"redis-server failed (exit {proc.returncode}): {proc.stdout}{proc.stderr}")
+    return conf
 
 
 def _quote(value: str) -> str:
@@ -258,5 +335,5 @@ def _wait_until(done: Callable[[], bool], timeout_s: float, what: str, directory
         if time.monotonic() > deadline:
             log = directory / "redis.log"
             tail = log.read_text(errors="replace")[-2000:] if log.exists() else "(no log)"
-            raise RuntimeError(f"{what} within {timeout_s:.1f} s; {log}:\n{tail}")
+            raise RedisUnavailable(f"{what} within {timeout_s:.1f} s; {log}:\n{tail}")
         time.sleep(_POLL_S)

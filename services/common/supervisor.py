@@ -46,12 +46,15 @@ class ServiceSpec:
         argv: ``dreamctl`` arguments, e.g. ``("serve", "retarget", "--port", "8101")``.
         url: Base URL of its HTTP API, or None for a process without one (workers).
         env: Extra environment variables for this child.
+        command: A whole command line to run instead of ``dreamctl argv…`` (the embedded
+            ``redis-server``); ``argv`` is then only its description.
     """
 
     name: str
     argv: tuple[str, ...]
     url: str | None = None
     env: Mapping[str, str] = field(default_factory=dict)
+    command: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -126,8 +129,9 @@ class Supervisor:
             log = open(self.log_dir / f"{spec.name}.log", "ab")  # noqa: SIM115 - closed in stop()
             self._logs[spec.name] = log
         env = {**self._env, **spec.env}
+        cmd = list(spec.command) if spec.command else [sys.executable, "-m", "services.cli", *spec.argv]
         child.process = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", *spec.argv],
+            cmd,
             stdout=log,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
@@ -136,7 +140,8 @@ class Supervisor:
         )
         child.started_at = time.monotonic()
         child.restart_at = None
-        logger.info("started %s (pid %d): dreamctl %s", spec.name, child.process.pid, " ".join(spec.argv))
+        what = " ".join(spec.command) if spec.command else f"dreamctl {' '.join(spec.argv)}"
+        logger.info("started %s (pid %d): %s", spec.name, child.process.pid, what)
 
     def poll(self) -> None:
         """One monitor pass: notice exits, schedule and perform restarts."""

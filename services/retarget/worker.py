@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
-import threading
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +29,7 @@ from protos.api_retarget import FilterOptions, ItemFailure, ProcessingOptions
 from protos.errors import InvalidInput
 from protos.jobs import JobState
 from services.common.artifacts import ArtifactStore, atomic_write_json
-from services.common.queue import JobContext, Worker
+from services.common.queue import JobContext, Worker, run_until_signalled
 from services.common.redis_server import connect
 from services.common.settings import resolve_data_path
 from services.retarget.builds import DatasetsService, cache_dir, work_dir
@@ -168,23 +166,5 @@ def run_worker(settings: RetargetServiceSettings, concurrency: int | None = None
     handler = RetargetHandler(service)
     n = concurrency or settings.concurrency
     workers = [Worker(service.queue, handler, block_ms=settings.block_ms) for _ in range(n)]
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda _s, _f: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
-    counts = [0] * n
-
-    def serve(k: int) -> None:
-        counts[k] = workers[k].run(stop_event=stop)
-
-    threads = [threading.Thread(target=serve, args=(k,), name=f"retarget-worker-{k}") for k in range(n)]
     logger.info("retarget worker: %d thread(s) on %s", n, service.queue.stream)
-    try:
-        for t in threads:
-            t.start()
-        while any(t.is_alive() for t in threads):
-            for t in threads:
-                t.join(timeout=0.5)
-    finally:
-        stop.set()
-        for sig, old in previous.items():
-            signal.signal(sig, old)
-    return sum(counts)
+    return run_until_signalled(workers)  # stops within 5 s of SIGTERM (an unfinished item is released)

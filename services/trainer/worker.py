@@ -11,8 +11,6 @@ from __future__ import annotations
 import json
 import logging
 import shutil
-import signal
-import threading
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +18,7 @@ from protos.errors import InvalidInput
 from protos.jobs import JobState
 from protos.policy import CONTROL_HZ
 from services.common.artifacts import ArtifactKind, ArtifactStore
-from services.common.queue import JobContext, Worker
+from services.common.queue import JobContext, Worker, run_until_signalled
 from services.common.redis_server import connect
 from services.common.settings import load_settings
 from services.trainer.config import TrainerSettings
@@ -166,11 +164,5 @@ def run_worker(threads: int | None = None, settings: TrainerSettings | None = No
     worker = Worker(
         jobs.queue, TrainHandler(jobs, threads), block_ms=settings.block_ms, permanent_errors=(InvalidInput,)
     )
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda _s, _f: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
     logger.info("trainer worker on %s", jobs.queue.stream)
-    try:
-        return worker.run(stop_event=stop)
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
+    return run_until_signalled(worker)  # stops within 5 s of SIGTERM (an unfinished job is released)

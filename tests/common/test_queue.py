@@ -21,7 +21,16 @@ import redis
 from protos.errors import InvalidInput
 from protos.jobs import JobState, JobStatus
 from services.common.queue import GROUP, JobContext, JobQueue, Worker
-from services.common.redis_server import connect, ensure_embedded, redis_dir, socket_path, stop_embedded
+from services.common.redis_server import (
+    answers,
+    clear_supervised,
+    connect,
+    ensure_embedded,
+    redis_dir,
+    server_command,
+    socket_path,
+    stop_embedded,
+)
 from tests.common.queue_worker_proc import CLAIM_IDLE_MS, executions_key
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -340,3 +349,160 @@ def test_overlong_home_gets_a_short_socket(tmp_path: Path) -> None:
         assert connect(None, home).ping()
     finally:
         stop_embedded(home)
+
+
+# --- outages and stops: neither uses an attempt -------------------------------------------------
+
+STOP_BOUND_S = 5.0
+"""Issue 13: a worker exits within 5 s of SIGTERM (``STOP_GRACE_S`` + the release)."""
+
+
+@pytest.fixture
+def killable(tmp_path: Path) -> Iterator[tuple[Path, Callable[[], subprocess.Popen[bytes]]]]:
+    """A home whose embedded redis-server runs in the foreground here: ``start()`` (re)starts it."""
+    home = tmp_path / "home"
+    cmd = server_command(home, os.getpid())  # marked supervised: clients never start their own
+    procs: list[subprocess.Popen[bytes]] = []
+
+    def start() -> subprocess.Popen[bytes]:
+        procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        wait_for(lambda: answers(home), "redis to answer")
+        return procs[-1]
+
+    yield home, start
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait(timeout=DEADLINE_S)
+    clear_supervised(home)
+
+
+def _kill(proc: subprocess.Popen[bytes]) -> None:
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=DEADLINE_S)
+
+
+def test_outage_longer_than_the_claim_idle_time_uses_no_attempt(
+    killable: tuple[Path, Callable[[], subprocess.Popen[bytes]]], prefix: str
+) -> None:
+    home, start = killable
+    server = start()
+    client = connect(None, home)
+    queue = JobQueue(client, KIND, prefix=prefix, claim_idle_ms=CLAIM_IDLE_MS)
+    go, stop = threading.Event(), threading.Event()
+    runs: list[tuple[str, int, str]] = []
+
+    def handler(job: JobState, ctx: JobContext) -> dict[str, Any]:
+        runs.append((job.id, ctx.attempt, ctx.consumer))
+        ctx.progress(0.5, "working")
+        if job.payload.get("block"):
+            go.wait(DEADLINE_S)
+        return {"by": ctx.consumer}
+
+    long_job = queue.submit({"block": True}, job_id="long")
+    owner = threading.Thread(target=Worker(queue, handler, consumer="owner", block_ms=50).run, args=(stop,))
+    owner.start()
+    thief = threading.Thread(target=Worker(queue, handler, consumer="thief", block_ms=50).run, args=(stop,))
+    try:
+        wait_for(lambda: queue.get(long_job).message == "working", "the long job to start")
+        queued = queue.submit({}, job_id="queued")  # nobody free to take it: it waits in the stream
+        _kill(server)
+        thief.start()  # a worker started during the outage waits for Redis
+        time.sleep(3 * CLAIM_IDLE_MS / 1000)  # the entry's idle time runs on
+        start()  # from the AOF
+        wait_for(lambda: (s := queue.get(queued)) is not None and s.status == JobStatus.SUCCEEDED, "queued")
+        time.sleep(3 * CLAIM_IDLE_MS / 1000)  # the thief could steal the long job now, were it stale
+        go.set()
+        wait_for(lambda: queue.get(long_job).status == JobStatus.SUCCEEDED, "the long job to finish")
+    finally:
+        go.set()
+        stop.set()
+        owner.join(timeout=DEADLINE_S)
+        if thief.is_alive():
+            thief.join(timeout=DEADLINE_S)
+    long_state, queued_state = queue.get(long_job), queue.get(queued)
+    assert (long_state.attempts, long_state.worker, long_state.error) == (1, "owner", None)
+    assert (queued_state.attempts, queued_state.worker) == (1, "thief")
+    assert sorted(runs) == [("long", 1, "owner"), ("queued", 1, "thief")]
+    assert queue.stats().pending == 0 and queue.dead_letters() == []
+
+
+def test_handler_that_loses_redis_is_released_without_using_an_attempt(
+    killable: tuple[Path, Callable[[], subprocess.Popen[bytes]]], prefix: str
+) -> None:
+    home, start = killable
+    server = start()
+    client = connect(None, home)
+    queue = JobQueue(client, KIND, prefix=prefix, claim_idle_ms=CLAIM_IDLE_MS)
+    go, stop = threading.Event(), threading.Event()
+    runs: list[int] = []
+
+    def handler(job: JobState, ctx: JobContext) -> dict[str, Any]:
+        runs.append(ctx.attempt)
+        ctx.progress(0.5, "working")
+        go.wait(DEADLINE_S)
+        return {"count": int(client.incr(f"{prefix}:count"))}  # bookkeeping in Redis, like item_done
+
+    job_id = queue.submit({})
+    worker = threading.Thread(target=Worker(queue, handler, consumer="w", block_ms=50).run, args=(stop,))
+    worker.start()
+    try:
+        wait_for(lambda: queue.get(job_id).message == "working", "the job to start")
+        _kill(server)
+        go.set()  # the handler now fails on Redis: the worker keeps the job to release it
+        time.sleep(3 * CLAIM_IDLE_MS / 1000)
+        start()
+        wait_for(lambda: queue.get(job_id).status == JobStatus.SUCCEEDED, "the job to finish")
+    finally:
+        go.set()
+        stop.set()
+        worker.join(timeout=DEADLINE_S)
+    state = queue.get(job_id)
+    assert (state.attempts, state.result, runs) == (1, {"count": 1}, [1, 1]), "released, run again"
+    assert queue.stats().pending == 0
+
+
+def test_a_stopping_worker_gives_a_cooperative_job_back(queue: JobQueue) -> None:
+    stop = threading.Event()
+    seen: list[int] = []
+
+    def cooperative(job: JobState, ctx: JobContext) -> dict[str, Any]:
+        seen.append(ctx.attempt)
+        ctx.progress(0.3, "checkpointed")
+        while not ctx.cancelled():
+            time.sleep(0.01)
+        return {"partial": True}
+
+    job_id = queue.submit({})
+    worker = threading.Thread(target=Worker(queue, cooperative, block_ms=50).run, args=(stop,))
+    worker.start()
+    wait_for(lambda: queue.get(job_id).message == "checkpointed", "the job to start")
+    stop.set()
+    worker.join(timeout=DEADLINE_S)
+    state = queue.get(job_id)
+    assert (state.status, state.attempts, state.result) == (JobStatus.QUEUED, 0, None)
+    assert state.message == "released (worker stopping)"
+    assert Worker(queue, lambda job, ctx: {"attempt": ctx.attempt}).run_once(block_ms=50) == job_id
+    state = queue.get(job_id)
+    assert (state.status, state.attempts, state.result, seen) == (JobStatus.SUCCEEDED, 1, {"attempt": 1}, [1])
+
+
+def test_sigterm_stops_a_worker_within_five_seconds_and_releases_its_job(
+    client: redis.Redis, prefix: str, queue: JobQueue, artifacts: Path, spawn: Callable[..., Any]
+) -> None:
+    job_id = queue.submit({"n": 4, "hang_first": True}, job_id="stuck")  # never checks ctx.cancelled()
+    a = spawn("a")
+    wait_for(lambda: (s := queue.get(job_id)) is not None and s.message == "hanging", "attempt 1 to hang")
+    t0 = time.monotonic()
+    a.send_signal(signal.SIGTERM)
+    code = a.wait(timeout=DEADLINE_S)
+    stopped_s = time.monotonic() - t0
+    assert code == 0 and stopped_s < STOP_BOUND_S, f"exit {code} after {stopped_s:.2f} s"
+    state = queue.get(job_id)
+    assert (state.status, state.attempts) == (JobStatus.QUEUED, 0), "given back, the attempt uncounted"
+    (artifacts / "stuck.release").touch()
+    b = spawn("b", max_jobs=1)
+    assert b.wait(timeout=DEADLINE_S) == 0
+    state = queue.get(job_id)
+    assert (state.status, state.attempts, state.worker) == (JobStatus.SUCCEEDED, 1, "b")
+    assert executions(client, prefix) == ["stuck:1:a", "stuck:1:b"]
