@@ -26,6 +26,7 @@ releases what is still running ``STOP_GRACE_S`` after SIGTERM and exits.
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import logging
 import math
@@ -96,6 +97,10 @@ within 5 s of SIGTERM (issue 13)."""
 
 RELEASE_TIMEOUT_S = 1.0
 """Longest wait for the releases of unfinished jobs on a forced exit."""
+
+STOP_DEADLINE_S = 4.5
+"""Backstop after a stop signal: ``faulthandler`` dumps the threads' stacks and kills the process
+(exit code 1) if it is still alive this long after the signal (under the 5 s promise)."""
 
 
 def _text(value: Any) -> str:
@@ -698,26 +703,37 @@ def run_until_signalled(
     signals: Sequence[signal.Signals] = (signal.SIGTERM, signal.SIGINT),
     grace_s: float = STOP_GRACE_S,
 ) -> int:
-    """Run ``workers`` (each on its own thread) until one of ``signals``; then stop within ``grace_s``.
+    """Run ``workers`` (each on its own thread) until one of ``signals``; then exit within 5 s.
 
     On the signal every worker stops taking jobs and every running handler sees
     ``ctx.cancelled()``: one that saves its state and returns has its job given back to the queue
     with the attempt uncounted. A handler still running after ``grace_s`` has its job released
-    the same way (:meth:`Worker.release_current`), and the process exits at once (``os._exit(0)``)
-    so that a long unit (a retargeting solve, a sampling round) never holds up a shutdown.
+    the same way (:meth:`Worker.release_current`). Then the process exits at once
+    (``os._exit(0)``, every job's state being in Redis and every artifact written atomically), so
+    that neither a long unit (a retargeting solve, a sampling round) nor the interpreter's
+    teardown (thread pools, accelerator runtimes) holds up a shutdown; ``faulthandler`` kills it
+    with a traceback dump if even that takes past :data:`STOP_DEADLINE_S`.
 
-    Call from the main thread (signal handlers are process-wide). Returns the number of handler runs.
+    Call from the main thread (signal handlers are process-wide). Returns the number of handler
+    runs only when the workers end by themselves (``max_jobs``); after a signal it does not return.
     """
     pool = [workers] if isinstance(workers, Worker) else list(workers)
     stop = threading.Event()
     for w in pool:
         w.stopping = stop
     counts = [0] * len(pool)
+    signalled_at: list[float] = []
 
     def serve(k: int) -> None:
         counts[k] = pool[k].run(stop_event=stop)
 
-    previous = {sig: signal.signal(sig, lambda _signum, _frame: stop.set()) for sig in signals}
+    def on_signal(signum: int, _frame: Any) -> None:
+        if not signalled_at:
+            signalled_at.append(time.monotonic())
+            faulthandler.dump_traceback_later(STOP_DEADLINE_S, exit=True)  # a C thread: no GIL needed
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in signals}
     threads = [
         threading.Thread(target=serve, args=(k,), name=f"worker-{k}", daemon=True) for k in range(len(pool))
     ]
@@ -726,25 +742,34 @@ def run_until_signalled(
             t.start()
         while any(t.is_alive() for t in threads) and not stop.wait(0.2):
             pass
-        deadline = time.monotonic() + grace_s
+        if not signalled_at:
+            for t in threads:
+                t.join()
+            return sum(counts)
+        deadline = signalled_at[0] + grace_s
         for t in threads:
             t.join(timeout=max(0.0, deadline - time.monotonic()))
-        if any(t.is_alive() for t in threads):
-            _force_exit(pool, grace_s)
-        return sum(counts)
+        busy = [w for w, t in zip(pool, threads, strict=True) if t.is_alive()]
+        if busy:
+            logger.warning(
+                "handlers still running %.1f s after the stop signal; releasing their jobs", grace_s
+            )
+            _release_all(busy)
+        logger.info(
+            "stopped %.2f s after the signal (%d job(s) run)", time.monotonic() - signalled_at[0], sum(counts)
+        )
+        logging.shutdown()
+        os._exit(0)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 
 
-def _force_exit(pool: Sequence[Worker], grace_s: float) -> None:
-    """Release the jobs still running after the grace period (bounded) and exit the process now."""
-    logger.warning("handlers still running %.1f s after the stop signal; releasing their jobs", grace_s)
+def _release_all(pool: Sequence[Worker]) -> None:
+    """Release the jobs of ``pool``'s running handlers, waiting at most :data:`RELEASE_TIMEOUT_S`."""
     releasers = [threading.Thread(target=w.release_current, daemon=True) for w in pool]
     for t in releasers:
         t.start()
     deadline = time.monotonic() + RELEASE_TIMEOUT_S
     for t in releasers:
         t.join(timeout=max(0.0, deadline - time.monotonic()))
-    logging.shutdown()
-    os._exit(0)

@@ -9,6 +9,7 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -54,6 +55,16 @@ def _answers(home: Path) -> bool:
         return bool(connect(embedded_url(home), home).ping())
     except (redis.exceptions.ConnectionError, OSError):
         return False
+
+
+def _status(url: str) -> int:
+    try:
+        with urllib.request.urlopen(url, timeout=5) as r:
+            return int(r.status)
+    except urllib.error.HTTPError as exc:
+        return int(exc.code)
+    except OSError:
+        return 0
 
 
 def _cli(*args: str, home: Path) -> subprocess.CompletedProcess[str]:
@@ -137,6 +148,27 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
                 time.sleep(0.2)
         else:
             pytest.fail("restarted retarget-api never became healthy")
+
+        # the embedded Redis is supervised like the rest: SIGKILLed, it comes back from its AOF
+        assert "redis" in pids and "(supervised: restarted when it dies)" in text, text
+        client = connect(embedded_url(home), home)
+        client.set("up-probe", "kept")
+        t0 = time.monotonic()
+        os.kill(pids["redis"], signal.SIGKILL)
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if (m := _STARTED.search(line)) and m.group(1) == "redis":
+                break
+        assert "redis exited with code -9" in "".join(lines)
+        for _ in range(300):
+            if _answers(home) and _status(f"http://127.0.0.1:{base}/v1/datasets") == 200:
+                break
+            time.sleep(0.1)
+        else:
+            pytest.fail("the APIs did not recover after the embedded Redis was killed")
+        print(f"FIGURE up: redis SIGKILL -> API answers again in {time.monotonic() - t0:.2f} s")
+        assert client.get("up-probe") == b"kept", "nothing acknowledged is lost"
 
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=60) == 0
