@@ -498,6 +498,7 @@ def test_sigterm_stops_a_worker_within_five_seconds_and_releases_its_job(
     code = a.wait(timeout=DEADLINE_S)
     stopped_s = time.monotonic() - t0
     assert code == 0 and stopped_s < STOP_BOUND_S, f"exit {code} after {stopped_s:.2f} s"
+    print(f"\nFIGURE queue worker (handler ignores the stop) exited {stopped_s:.2f} s after SIGTERM")
     state = queue.get(job_id)
     assert (state.status, state.attempts) == (JobStatus.QUEUED, 0), "given back, the attempt uncounted"
     (artifacts / "stuck.release").touch()

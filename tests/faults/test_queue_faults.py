@@ -233,7 +233,7 @@ def test_redis_killed_during_a_dataset_build(queue_redis: QueueRedis, tmp_path: 
     prefix = f"t{uuid.uuid4().hex[:8]}"
     settings = settings_for(home, root, prefix, claim_idle_ms=CLAIM_IDLE_MS)
     client = TestClient(create_app(settings))
-    body = {"name": "faults", "sources": [{"format": "g1", "path": "g1/*.npz"}]}
+    body: dict[str, Any] = {"name": "faults", "sources": [{"format": "g1", "path": "g1/*.npz"}]}
     body["options"] = {"processing": {"window_frames": 100, "overlap_frames": 20}}
     created = client.post("/v1/datasets", json=body)
     assert created.status_code == 201, created.text
@@ -352,9 +352,7 @@ def test_redis_killed_during_a_prior_batch(
             page = client.get(f"/v1/batches/{bid}/trajectories", params={"limit": 100}).json()
 
             # SIGTERM mid-round: gone within 5 s; the batch is queued again, its rounds kept
-            big = client.post("/v1/batches", json=body | {"count": 1000, "seed": 10}).json()[
-                "id"
-            ]
+            big = client.post("/v1/batches", json=body | {"count": 1000, "seed": 10}).json()["id"]
             big_rounds = work_dir(service.store, big) / "rounds"
             _wait(
                 "a round of the second batch",
