@@ -665,7 +665,7 @@ class Worker:
                 )
                 if self.stopping.wait(wait_s) and script == "release":
                     raise
-                wait_s = min(2 * wait_s, RETRY_MAX_S)
+                wait_s = min(2 * wait_s, RETRY_MAX_S, self.heartbeat_s)  # lands before a re-claim may
 
     def _read(self, block_ms: int | None) -> tuple[str, str] | None:
         """Read one new entry for this consumer; ``(entry id, job id)`` or None."""
