@@ -158,7 +158,7 @@ def _g1_root(root: Path, demo: Path, n: int) -> Path:
 def test_apis_answer_503_with_retry_after_while_redis_is_down(
     queue_redis: QueueRedis, tmp_path: Path, demo_dir: Path, demo_g1_clip: Any
 ) -> None:
-    from services.prior.app import create_app as prior_app
+    from services.prior.api.app import create_app as prior_app
     from services.retarget.app import create_app as retarget_app
     from services.trainer.app import create_app as trainer_app
     from services.trainer.config import TrainerSettings
@@ -289,8 +289,8 @@ def queue_tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory, demo_dir: Pa
     from protos.motion import feature_statistics
     from protos.trajectory_formats import from_mjlab_npz
     from services.common.motion_features import encode_trajectory
-    from services.prior.data import MotionClip
-    from services.prior.train import TRAIN_PRESETS, train
+    from services.prior.training.data import MotionClip
+    from services.prior.training.loop import TRAIN_PRESETS, train
 
     clips = []
     for path in sorted((demo_dir / "g1" / "whole_body_tracking").glob("*.npz")):
@@ -317,8 +317,8 @@ def test_redis_killed_during_a_prior_batch(
     queue_redis: QueueRedis, queue_tiny_checkpoint: Path, tmp_path: Path
 ) -> None:
     from protos.trajectory import RobotTrajectory
-    from services.prior.app import create_app
-    from services.prior.batches import work_dir
+    from services.prior.api.app import create_app
+    from services.prior.batches.jobs import work_dir
     from tests.prior.server_env import JAX_TEST_CACHE, settings_for
 
     home = queue_redis.home
@@ -382,7 +382,7 @@ def test_redis_killed_during_a_prior_batch(
 def test_sigterm_stops_a_prior_train_worker_with_a_checkpoint(
     queue_redis: QueueRedis, tmp_path: Path, demo_g1_clip: Any
 ) -> None:
-    from services.prior.app import create_app
+    from services.prior.api.app import create_app
     from tests.prior.server_env import settings_for, write_dataset
 
     home = queue_redis.home
