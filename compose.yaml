@@ -12,7 +12,8 @@ x-dreamctl: &dreamctl
 services:
   redis:
     image: redis:7
-    command: ["redis-server", "--appendonly", "yes"]
+    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec"]
+    restart: unless-stopped  # an outage is survived by the services (503 + Retry-After), then recovered
     volumes: [redis-data:/data]
     healthcheck:
       test: ["CMD", "redis-cli", "ping"]
