@@ -48,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stage", action="append", help="run only these stages (repeatable; default all)")
     p.set_defaults(func=_demo)
 
-    from services.common.cli_groups import subgroup
+    from services.cli.groups import subgroup
 
     bench = subgroup(sub, "bench", "benchmarks: ours against a named reference, side by side")
     b = bench.add_parser(
@@ -71,7 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _urls(args: argparse.Namespace) -> dict[str, str]:
-    from services.common.cli_up import PORTS, ports_from
+    from services.cli.up import PORTS, ports_from
 
     ports = PORTS if args.base_port is None else ports_from(args.base_port)
     given = {"retarget": args.retarget_url, "prior": args.prior_url, "trainer": args.trainer_url}

@@ -100,7 +100,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _add_server(sub: argparse._SubParsersAction, ps: argparse._SubParsersAction) -> None:
     """``serve prior``, ``prior worker``, ``prior train-worker``, ``bench prior-server`` (docs/prior.md)."""
-    from services.common.cli_groups import add_serve_arguments, subgroup
+    from services.cli.groups import add_serve_arguments, subgroup
 
     serve = subgroup(sub, "serve", "run a service's HTTP API")
     p = serve.add_parser("prior", help="the prior server: sampling, task templates, reference batches")
@@ -181,7 +181,7 @@ def _settings_with(args: argparse.Namespace, **fields: object) -> object:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from services.common.cli_groups import run_app
+    from services.cli.groups import run_app
 
     device, amp = _device_of(args)
     settings = _settings_with(
@@ -356,7 +356,7 @@ def _baseline(args: argparse.Namespace) -> int:
 
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:
-    from services.common.cli_groups import subgroup
+    from services.cli.groups import subgroup
 
     bench = subgroup(sub, "bench", "side-by-side benchmarks against named references")
     p = bench.add_parser("prior", help="omnicontrol preset vs the fast default on the same prompts")

@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from services.common.cli_groups import subgroup
+from services.cli.groups import subgroup
 
 if TYPE_CHECKING:  # pragma: no cover
     from protos.human import HumanClip

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from protos.errors import InvalidInput
-from services.common.cli_groups import add_serve_arguments, run_app, subgroup
+from services.cli.groups import add_serve_arguments, run_app, subgroup
 from services.retarget.bench import register_bench
 
 __all__ = ["RUN_MIN_SECONDS", "register"]

@@ -15,7 +15,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from services.common.cli_groups import subgroup
+from services.cli.groups import subgroup
 
 __all__ = ["add_sim_dds_arguments", "register", "run_dds_sim"]
 

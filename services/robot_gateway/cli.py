@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from protos.errors import InvalidInput
-from services.common.cli_groups import subgroup
+from services.cli.groups import subgroup
 from services.common.g1_scene import PHYSICS_HZ
 from services.robot_gateway import bridge_cli
 

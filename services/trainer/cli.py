@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from protos.errors import InvalidInput
-from services.common.cli_groups import add_serve_arguments, run_app, subgroup
+from services.cli.groups import add_serve_arguments, run_app, subgroup
 
 __all__ = ["SERVE_PORT", "register"]
 

@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 
 from protos.errors import InvalidInput
-from services.common import cli_data, demo_data
+from services.cli import data as cli_data
+from services.common import demo_data
 from services.common.demo_data import WHEELS, fetch_demo, heights_from_pickle, load_manifest
 
 

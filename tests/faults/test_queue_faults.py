@@ -31,8 +31,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from protos.jobs import JobState, JobStatus
+from services.cli.supervisor import ServiceSpec, Supervisor, SupervisorOptions
 from services.common.redis_server import answers, clear_supervised, connect, server_command
-from services.common.supervisor import ServiceSpec, Supervisor, SupervisorOptions
 
 ROOT = Path(__file__).resolve().parents[2]
 DEADLINE_S = 120.0

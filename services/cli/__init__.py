@@ -12,13 +12,13 @@ from protos.errors import InvalidInput
 __all__ = ["CLI_MODULES", "build_parser", "main"]
 
 CLI_MODULES: tuple[str, ...] = (
-    "services.common.cli_data",
-    "services.common.cli_motion",
+    "services.cli.data",
+    "services.cli.motion",
     "services.retarget.cli",
     "services.robot_gateway.cli",
     "services.prior.cli",
     "services.trainer.cli",
-    "services.common.cli_up",
+    "services.cli.up",
     "services.demo.cli",
 )
 """Modules whose ``register(subparsers)`` adds commands; each imports lightly (no torch/JAX)."""

@@ -1,4 +1,4 @@
-"""``dreamctl up``: every service of the system on one machine, supervised (``services.common.supervisor``).
+"""``dreamctl up``: every service of the system on one machine, supervised (``services.cli.supervisor``).
 
 Processes (each a ``dreamctl`` subcommand, so the same commands compose.yaml runs):
 
@@ -46,7 +46,7 @@ from typing import TYPE_CHECKING
 from protos.errors import InvalidInput
 
 if TYPE_CHECKING:
-    from services.common.supervisor import Supervisor
+    from services.cli.supervisor import Supervisor
 
 __all__ = ["PORTS", "plan", "ports_from", "register"]
 
@@ -108,7 +108,7 @@ def _has_command(parser: argparse.ArgumentParser, path: tuple[str, ...]) -> bool
 def plan(args: argparse.Namespace, home: Path) -> tuple[list, list[tuple[str, str]]]:
     """The processes to run and the skipped ones with reasons: ``(specs, [(name, reason)])``."""
     from services.cli import build_parser
-    from services.common.supervisor import ServiceSpec
+    from services.cli.supervisor import ServiceSpec
 
     _counts(args)
     parser = build_parser()
@@ -163,8 +163,8 @@ def plan(args: argparse.Namespace, home: Path) -> tuple[list, list[tuple[str, st
 
 
 def _up(args: argparse.Namespace) -> int:
+    from services.cli.supervisor import Supervisor
     from services.common.settings import CommonSettings, load_settings
-    from services.common.supervisor import Supervisor
 
     settings = load_settings()
     if args.home is not None:
@@ -216,6 +216,7 @@ def _supervise_redis(home: Path, log_dir: Path, env: dict[str, str]) -> Supervis
     A server already running as a daemon (started by an earlier command) is stopped first (it
     saves) and taken over; one that another ``dreamctl up`` supervises is left to it (None).
     """
+    from services.cli.supervisor import ServiceSpec, Supervisor
     from services.common.redis_server import (
         START_TIMEOUT_S,
         answers,
@@ -224,7 +225,6 @@ def _supervise_redis(home: Path, log_dir: Path, env: dict[str, str]) -> Supervis
         stop_embedded,
         supervised,
     )
-    from services.common.supervisor import ServiceSpec, Supervisor
 
     if supervised(home):
         print(f"redis     {embedded_url(home)} (supervised by another dreamctl up)", flush=True)
