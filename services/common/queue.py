@@ -39,7 +39,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from datetime import UTC, datetime
-from typing import Any, cast
+from typing import Any, ClassVar, cast
 
 import redis
 
@@ -62,6 +62,7 @@ __all__ = [
     "JobContext",
     "JobHandler",
     "JobQueue",
+    "JobService",
     "Worker",
     "run_until_signalled",
 ]
@@ -773,3 +774,73 @@ def _release_all(pool: Sequence[Worker]) -> None:
     deadline = time.monotonic() + RELEASE_TIMEOUT_S
     for t in releasers:
         t.join(timeout=max(0.0, deadline - time.monotonic()))
+
+
+class JobService:
+    """The one base of every service's job bookkeeping: its stream, settings and artifact store.
+
+    Subclasses set :attr:`KIND` (the stream, DESIGN.md: one per job kind) and add what their jobs
+    need (submit, status, artifact paths); the queue is built here, once, from the settings'
+    shared fields (``settings.JobQueueSettings``).
+    """
+
+    KIND: ClassVar[str]
+    """The job stream's kind."""
+    settings: Any
+    """Service settings (a subclass of ``settings.JobQueueSettings``; subclasses narrow the type)."""
+
+    def __init__(self, settings: Any, client: redis.Redis, store: Any) -> None:
+        """Bind the settings (a ``JobQueueSettings``), the Redis client and the artifact store."""
+        self.settings = settings
+        self.store = store
+        """Artifact store (``services.common.artifacts.ArtifactStore``)."""
+        self.queue = JobQueue(
+            client,
+            self.KIND,
+            prefix=settings.queue_prefix,
+            max_attempts=settings.max_attempts,
+            claim_idle_ms=settings.claim_idle_ms,
+        )
+        """The job stream."""
+
+    @classmethod
+    def serve(
+        cls,
+        settings: Any,
+        make_handler: Callable[[Any], JobHandler],
+        *,
+        max_jobs: int | None = None,
+        threads: int = 1,
+        **worker_options: Any,
+    ) -> int:
+        """Run one worker of this stream: connect, build the service and its handler, serve.
+
+        The one worker loop of every service (``prior worker``, ``prior train-worker``,
+        ``trainer worker``, ``retarget worker``): until SIGTERM/SIGINT (:func:`run_until_signalled`:
+        it stops within 5 s, releasing an unfinished job) or ``max_jobs`` jobs.
+
+        Args:
+            settings: The service's settings (``settings.JobQueueSettings``).
+            make_handler: ``service -> handler(job, ctx)``.
+            max_jobs: Stop after this many jobs (tests, one thread); None: until a signal.
+            threads: Worker threads sharing the one handler (and what it holds, e.g. a compiled pool).
+            worker_options: Extra :class:`Worker` options (``permanent_errors``, ...).
+
+        Returns:
+            The number of jobs run.
+        """
+        from services.common.artifacts import ArtifactStore
+        from services.common.redis_server import connect
+
+        service = cls(
+            settings, connect(settings.redis_url, settings.home), ArtifactStore.from_settings(settings)
+        )
+        handler = make_handler(service)
+        workers = [
+            Worker(service.queue, handler, block_ms=settings.block_ms, **worker_options)
+            for _ in range(threads)
+        ]
+        logger.info("%s worker: %d thread(s) on %s", cls.KIND, threads, service.queue.stream)
+        if max_jobs is not None:
+            return workers[0].run(max_jobs=max_jobs)
+        return run_until_signalled(workers)  # stops within 5 s of SIGTERM (an unfinished job is released)

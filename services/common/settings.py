@@ -54,6 +54,7 @@ __all__ = [
     "MIB",
     "MIN_TOKEN_LENGTH",
     "CommonSettings",
+    "JobQueueSettings",
     "LogLevel",
     "clear_settings_cache",
     "load_settings",
@@ -172,6 +173,24 @@ class CommonSettings(BaseSettings):
         if not self.data_roots:
             object.__setattr__(self, "data_roots", [self.home / "data"])
         return self
+
+
+class JobQueueSettings(CommonSettings):
+    """The job-queue settings every service with a job stream shares (``queue.JobService``).
+
+    A service's settings subclass this (with their own ``env_prefix``); a service whose jobs
+    need another claim time overrides ``claim_idle_ms`` with its reason.
+    """
+
+    queue_prefix: str = Field(default="dreamctl", pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+    """Prefix of every Redis key of the service (tests use their own to share one server)."""
+    claim_idle_ms: int = Field(default=60_000, ge=100)
+    """A job whose worker stopped heartbeating this long is re-claimed by another worker (and
+    resumes from what the last one stored), ms."""
+    max_attempts: int = Field(default=3, ge=1, le=100)
+    """Attempts per job before it is dead-lettered."""
+    block_ms: int = Field(default=2000, ge=10, le=60_000)
+    """How long a worker's read waits for a job, ms (also how quickly it notices a stop signal)."""
 
 
 @functools.cache

@@ -10,7 +10,7 @@ from pydantic_settings import NoDecode
 
 from protos.api_prior import MAX_SAMPLES_PER_REQUEST
 from services.common.devices import DEVICE_PATTERN
-from services.common.settings import CommonSettings
+from services.common.settings import JobQueueSettings
 
 __all__ = ["QUEUE_KIND", "TRAIN_QUEUE_KIND", "PriorSettings"]
 
@@ -20,10 +20,10 @@ TRAIN_QUEUE_KIND = "prior-train"
 """The job stream of prior trainings (``POST /v1/trainings``, ``dreamctl prior train-worker``)."""
 
 
-class PriorSettings(CommonSettings):
+class PriorSettings(JobQueueSettings):
     """Prior service settings; its own fields read ``DREAMCTL_PRIOR_<FIELD>``."""
 
-    model_config = CommonSettings.model_config | {"env_prefix": "DREAMCTL_PRIOR_"}
+    model_config = JobQueueSettings.model_config | {"env_prefix": "DREAMCTL_PRIOR_"}
 
     checkpoints: Annotated[list[str], NoDecode] = Field(default_factory=list)
     """Checkpoints to register: directories or ids under ``<home>/checkpoints`` (comma-separated in
@@ -47,15 +47,6 @@ class PriorSettings(CommonSettings):
     ``cuda:N`` (``DREAMCTL_PRIOR_DEVICE``; a worker pinned to one GPU: ``cuda:1``)."""
     mixed_precision: bool = False
     """bf16 autocast for the transformer's forward (sampling and training; guidance float32)."""
-    queue_prefix: str = Field(default="dreamctl", pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
-    """Prefix of every Redis key of the service (tests use their own to share one server)."""
-    claim_idle_ms: int = Field(default=60_000, ge=100)
-    """A batch job whose worker stopped heartbeating this long is re-claimed, ms (a round is
-    stored atomically, so the new worker resumes after the last stored round)."""
-    max_attempts: int = Field(default=3, ge=1, le=100)
-    """Attempts per batch job before it is dead-lettered."""
-    block_ms: int = Field(default=2000, ge=10, le=60_000)
-    """How long a worker's read waits for a job, ms (also how quickly it notices a stop signal)."""
     train_save_every_s: float = Field(default=60.0, ge=1.0, le=86_400.0)
     """A training job also saves its checkpoint this often, s, whatever the preset's step interval
     (a re-claimed job resumes there): 60 s loses at most a minute of a killed worker's training

@@ -38,7 +38,7 @@ from protos.api_retarget import (
 from protos.errors import InvalidInput
 from protos.jobs import ACTIVE_STATUSES, JobStatus
 from services.common.artifacts import ArtifactKind, ArtifactStore, atomic_write_json
-from services.common.queue import JobQueue
+from services.common.queue import JobService
 from services.common.settings import CommonSettings, resolve_data_path, resolve_data_paths
 from services.retarget.formats import FormatOptions, expand_paths, get_format
 from services.retarget.items import (
@@ -165,7 +165,7 @@ def plan_build(request: CreateDatasetRequest, settings: CommonSettings) -> dict[
     }
 
 
-class DatasetsService:
+class DatasetsService(JobService):
     """Submits and tracks dataset builds (the domain side of ``/v1/datasets``).
 
     Args:
@@ -174,21 +174,12 @@ class DatasetsService:
         store: Artifact store.
     """
 
+    KIND = QUEUE_KIND
+
     def __init__(self, settings: RetargetServiceSettings, client: redis.Redis, store: ArtifactStore) -> None:
-        self.settings = settings
-        """Service settings."""
+        super().__init__(settings, client, store)
         self.redis = client
         """Redis client."""
-        self.store = store
-        """Artifact store."""
-        self.queue = JobQueue(
-            client,
-            QUEUE_KIND,
-            prefix=settings.queue_prefix,
-            max_attempts=settings.max_attempts,
-            claim_idle_ms=settings.claim_idle_ms,
-        )
-        """The ``retarget`` job queue."""
         self._done = client.register_script(_DONE)
 
     def _key(self, dataset_id: str, what: str) -> str:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from pydantic import Field
 
+from services.common.settings import JobQueueSettings
 from services.retarget.config import RetargetSettings
 from services.retarget.jit_cache import compilation_cache_dir
 
@@ -19,19 +20,14 @@ QUEUE_KIND = "retarget"
 """The job stream of dataset items and finalisations (DESIGN.md: one stream per job kind)."""
 
 
-class RetargetServiceSettings(RetargetSettings):
+class RetargetServiceSettings(RetargetSettings, JobQueueSettings):
     """Retarget service settings; its own fields read ``DREAMCTL_RETARGET_<FIELD>``."""
 
-    queue_prefix: str = Field(default="dreamctl", pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
-    """Prefix of every Redis key of the service (tests use their own to share one server)."""
+    model_config = RetargetSettings.model_config  # the env prefix (a second base would override it)
+
     claim_idle_ms: int = Field(default=30_000, ge=100)
     """A job whose worker stopped heartbeating for this long is re-claimed by another, ms
     (``services.common.queue``; 30 s rides out GC pauses and a slow first compilation)."""
-    max_attempts: int = Field(default=3, ge=1, le=100)
-    """Attempts per job before it is dead-lettered; an item's last attempt records any error as
-    the item's failure, so a build still finishes."""
-    block_ms: int = Field(default=2000, ge=10, le=60_000)
-    """How long a worker's read waits for a job, ms (also how quickly it notices a stop signal)."""
     jax_cache_dir: Path | None = None
     """JAX's persistent compilation cache; None = ``<home>/cache/jax``. Share it between processes
     so that only the first one compiles (``services.retarget.jit_cache``)."""

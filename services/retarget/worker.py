@@ -28,9 +28,8 @@ from typing import Any
 from protos.api_retarget import FilterOptions, ItemFailure, ProcessingOptions
 from protos.errors import InvalidInput
 from protos.jobs import JobState
-from services.common.artifacts import ArtifactStore, atomic_write_json
-from services.common.queue import JobContext, Worker, run_until_signalled
-from services.common.redis_server import connect
+from services.common.artifacts import atomic_write_json
+from services.common.queue import JobContext
 from services.common.settings import resolve_data_path
 from services.retarget.builds import DatasetsService, cache_dir, work_dir
 from services.retarget.dataset import finalise_dataset
@@ -161,10 +160,4 @@ def run_worker(settings: RetargetServiceSettings, concurrency: int | None = None
         concurrency: Worker threads sharing one retargeter pool; default ``settings.concurrency``.
     """
     enable_compilation_cache(settings.compilation_cache)
-    client = connect(settings.redis_url, settings.home)
-    service = DatasetsService(settings, client, ArtifactStore.from_settings(settings))
-    handler = RetargetHandler(service)
-    n = concurrency or settings.concurrency
-    workers = [Worker(service.queue, handler, block_ms=settings.block_ms) for _ in range(n)]
-    logger.info("retarget worker: %d thread(s) on %s", n, service.queue.stream)
-    return run_until_signalled(workers)  # stops within 5 s of SIGTERM (an unfinished item is released)
+    return DatasetsService.serve(settings, RetargetHandler, threads=concurrency or settings.concurrency)

@@ -7,7 +7,7 @@ from pathlib import Path
 from pydantic import Field
 
 from services.common.progress import ProgressLog
-from services.common.settings import CommonSettings
+from services.common.settings import JobQueueSettings
 
 __all__ = ["QUEUE_KIND", "TrainerSettings", "progress_log"]
 
@@ -20,21 +20,13 @@ def progress_log(run_dir: Path) -> ProgressLog:
     return ProgressLog(run_dir / "progress.jsonl", ("iteration",))
 
 
-class TrainerSettings(CommonSettings):
+class TrainerSettings(JobQueueSettings):
     """Trainer settings; its own fields read ``DREAMCTL_TRAINER_<FIELD>``."""
 
-    model_config = CommonSettings.model_config | {"env_prefix": "DREAMCTL_TRAINER_"}
+    model_config = JobQueueSettings.model_config | {"env_prefix": "DREAMCTL_TRAINER_"}
 
     prior_url: str = "http://127.0.0.1:8102"
     """Base URL of the prior server that reference batches are pulled from."""
-    queue_prefix: str = Field(default="dreamctl", pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
-    """Prefix of every Redis key of the service (tests use their own to share one server)."""
-    claim_idle_ms: int = Field(default=60_000, ge=100)
-    """A job whose worker stopped heart-beating this long is re-claimed (and resumes), ms."""
-    max_attempts: int = Field(default=3, ge=1, le=100)
-    """Attempts per job before it is dead-lettered."""
-    block_ms: int = Field(default=2000, ge=10, le=60_000)
-    """How long a worker's read waits for a job, ms."""
     threads: int = Field(default=2, ge=1, le=256)
     """Physics threads per training job."""
     steps_per_env: int = Field(default=24, ge=1, le=1000)

@@ -13,14 +13,12 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
-import redis
-
 from protos.api_trainer import CurvePoint, TrainCurve, TrainJobRequest, TrainJobStatus
 from protos.errors import InvalidInput
 from protos.jobs import JobState, JobStatus
-from services.common.artifacts import ArtifactKind, ArtifactStore
+from services.common.artifacts import ArtifactKind
 from services.common.progress import ProgressLog, subsample
-from services.common.queue import JobQueue
+from services.common.queue import JobService
 from services.common.settings import resolve_data_path
 from services.trainer.config import QUEUE_KIND, TrainerSettings, progress_log
 
@@ -32,19 +30,13 @@ VIDEO_FILE = "eval.gif"
 """The evaluation rollout of a job's run directory."""
 
 
-class TrainJobs:
+class TrainJobs(JobService):
     """The ``train`` stream and the run / policy artifacts of its jobs."""
 
-    def __init__(self, settings: TrainerSettings, client: redis.Redis, store: ArtifactStore) -> None:
-        """Bind the queue (``settings.queue_prefix``) and the artifact store."""
-        self.settings, self.store = settings, store
-        self.queue = JobQueue(
-            client,
-            QUEUE_KIND,
-            prefix=settings.queue_prefix,
-            max_attempts=settings.max_attempts,
-            claim_idle_ms=settings.claim_idle_ms,
-        )
+    KIND = QUEUE_KIND
+
+    settings: TrainerSettings
+    """Service settings."""
 
     def run_dir(self, job_id: str) -> Path:
         """The job's run directory."""

@@ -17,9 +17,8 @@ from typing import Any
 from protos.errors import InvalidInput
 from protos.jobs import JobState
 from protos.policy import CONTROL_HZ
-from services.common.artifacts import ArtifactKind, ArtifactStore
-from services.common.queue import JobContext, Worker, run_until_signalled
-from services.common.redis_server import connect
+from services.common.artifacts import ArtifactKind
+from services.common.queue import JobContext
 from services.common.settings import load_settings
 from services.trainer.config import TrainerSettings
 from services.trainer.jobs import EVAL_FILE, TrainJobs
@@ -159,10 +158,6 @@ class TrainHandler:
 def run_worker(threads: int | None = None, settings: TrainerSettings | None = None) -> int:
     """Serve the ``train`` stream until SIGTERM/SIGINT; returns the number of jobs run."""
     settings = settings or load_settings(TrainerSettings)
-    client = connect(settings.redis_url, settings.home)
-    jobs = TrainJobs(settings, client, ArtifactStore.from_settings(settings))
-    worker = Worker(
-        jobs.queue, TrainHandler(jobs, threads), block_ms=settings.block_ms, permanent_errors=(InvalidInput,)
+    return TrainJobs.serve(
+        settings, lambda jobs: TrainHandler(jobs, threads), permanent_errors=(InvalidInput,)
     )
-    logger.info("trainer worker on %s", jobs.queue.stream)
-    return run_until_signalled(worker)  # stops within 5 s of SIGTERM (an unfinished job is released)

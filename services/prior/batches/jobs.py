@@ -16,14 +16,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import redis
 
 from protos.api_prior import BATCH_MANIFEST_SCHEMA, BatchCreated, BatchStatus, CreateBatchRequest
 from protos.errors import InvalidInput
 from protos.jobs import JobState, JobStatus
 from protos.trajectory import RobotTrajectory
 from services.common.artifacts import ArtifactKind, ArtifactStore, atomic_write_json
-from services.common.queue import JobQueue
+from services.common.queue import JobService
 from services.prior.api.model_registry import RegisteredModel
 from services.prior.batches.rounds import read_rounds, round_files
 from services.prior.config import QUEUE_KIND, PriorSettings
@@ -77,19 +76,13 @@ def _totals(rounds: list[dict[str, Any]]) -> tuple[int, int, dict[str, int]]:
     return sampled, accepted, rejections
 
 
-class BatchesService:
+class BatchesService(JobService):
     """Batch bookkeeping shared by the API and the workers."""
 
-    def __init__(self, settings: PriorSettings, client: redis.Redis, store: ArtifactStore) -> None:
-        self.settings = settings
-        self.store = store
-        self.queue = JobQueue(
-            client,
-            QUEUE_KIND,
-            prefix=settings.queue_prefix,
-            max_attempts=settings.max_attempts,
-            claim_idle_ms=settings.claim_idle_ms,
-        )
+    KIND = QUEUE_KIND
+
+    settings: PriorSettings
+    """Service settings."""
 
     def create(self, request: CreateBatchRequest, model: RegisteredModel) -> BatchCreated:
         """Submit a batch (a no-op returning ``created=False`` if the same batch exists)."""

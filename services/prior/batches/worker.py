@@ -17,9 +17,7 @@ from typing import Any
 
 from protos.api_prior import CreateBatchRequest
 from protos.jobs import JobState
-from services.common.artifacts import ArtifactStore
-from services.common.queue import JobContext, Worker, run_until_signalled
-from services.common.redis_server import connect
+from services.common.queue import JobContext
 from services.prior.batches.jobs import BatchesService, work_dir
 from services.prior.config import PriorSettings
 
@@ -93,13 +91,7 @@ def run_worker(settings: PriorSettings, max_jobs: int | None = None) -> int:
 
         torch.set_num_threads(settings.torch_threads)
     enable_jax_cache(settings.compilation_cache)
-    client = connect(settings.redis_url, settings.home)
-    service = BatchesService(settings, client, ArtifactStore.from_settings(settings))
-    worker = Worker(service.queue, BatchHandler(service), block_ms=settings.block_ms)
-    logger.info("prior worker %s on %s", worker.consumer, service.queue.stream)
-    if max_jobs is not None:
-        return worker.run(max_jobs=max_jobs)
-    return run_until_signalled(worker)
+    return BatchesService.serve(settings, BatchHandler, max_jobs=max_jobs)
 
 
 def enable_jax_cache(directory: Path) -> None:

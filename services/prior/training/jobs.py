@@ -20,14 +20,12 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-import redis
-
 from protos.api_prior import MAX_LOSS_POINTS, PriorTrainRequest, PriorTrainStatus
 from protos.errors import InvalidInput
 from protos.jobs import ACTIVE_STATUSES, JobStatus
-from services.common.artifacts import ArtifactKind, ArtifactStore, atomic_write_json
+from services.common.artifacts import ArtifactKind, atomic_write_json
 from services.common.progress import ProgressLog, subsample
-from services.common.queue import JobQueue
+from services.common.queue import JobService
 from services.prior.config import TRAIN_QUEUE_KIND, PriorSettings
 
 __all__ = ["COMMITTED_FILES", "ProgressLog", "TrainingConflict", "TrainingsService", "subsample"]
@@ -43,19 +41,13 @@ class TrainingConflict(InvalidInput):
     """The request clashes with an existing job or checkpoint (HTTP 409, naming the field)."""
 
 
-class TrainingsService:
+class TrainingsService(JobService):
     """Training bookkeeping shared by the API and the train workers."""
 
-    def __init__(self, settings: PriorSettings, client: redis.Redis, store: ArtifactStore) -> None:
-        self.settings = settings
-        self.store = store
-        self.queue = JobQueue(
-            client,
-            TRAIN_QUEUE_KIND,
-            prefix=settings.queue_prefix,
-            max_attempts=settings.max_attempts,
-            claim_idle_ms=settings.claim_idle_ms,
-        )
+    KIND = TRAIN_QUEUE_KIND
+
+    settings: PriorSettings
+    """Service settings."""
 
     def run_dir(self, job_id: str) -> Path:
         """The job's run directory, ``<home>/runs/prior-train-<id>``."""

@@ -22,9 +22,8 @@ import numpy as np
 from protos.errors import InvalidInput
 from protos.jobs import JobState
 from protos.motion import FEATURE_DIM
-from services.common.artifacts import ArtifactKind, ArtifactStore
-from services.common.queue import JobContext, Worker, run_until_signalled
-from services.common.redis_server import connect
+from services.common.artifacts import ArtifactKind
+from services.common.queue import JobContext
 from services.prior.config import PriorSettings
 from services.prior.training.jobs import COMMITTED_FILES, ProgressLog, TrainingsService
 
@@ -238,10 +237,4 @@ def run_train_worker(settings: PriorSettings, max_jobs: int | None = None) -> in
         import torch
 
         torch.set_num_threads(settings.torch_threads)
-    client = connect(settings.redis_url, settings.home)
-    service = TrainingsService(settings, client, ArtifactStore.from_settings(settings))
-    worker = Worker(service.queue, TrainingHandler(service), block_ms=settings.block_ms)
-    logger.info("prior train worker %s on %s", worker.consumer, service.queue.stream)
-    if max_jobs is not None:
-        return worker.run(max_jobs=max_jobs)
-    return run_until_signalled(worker)
+    return TrainingsService.serve(settings, TrainingHandler, max_jobs=max_jobs)
