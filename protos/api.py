@@ -7,15 +7,69 @@ Every 4xx/5xx response of a dreamctl service has the body :class:`ErrorBody`::
 
 Clients branch on ``code`` (stable, snake_case) and show ``message``; ``field`` names the input
 at fault (dotted location, or the field an :class:`~protos.errors.InvalidInput` named).
+
+Numbers in requests are finite and bounded: every float field of a request schema is a
+:data:`FiniteFloat` (or sits in a model whose config sets ``allow_inf_nan=False``) with bounds, so
+``1e999`` (which Python's ``json`` reads as ``inf``), ``Infinity`` and ``NaN`` get a 422 naming the
+field. Free-form JSON objects that are validated later (format options, filter parameters) are
+:data:`FiniteJsonObject`: a non-finite number anywhere inside is refused up front, naming its key.
 """
 
 from __future__ import annotations
 
-from typing import Any, Literal
+import math
+from collections.abc import Mapping, Sequence
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-__all__ = ["ErrorBody", "ErrorInfo", "Health"]
+__all__ = [
+    "ErrorBody",
+    "ErrorInfo",
+    "FiniteFloat",
+    "FiniteJsonObject",
+    "Health",
+    "non_finite_key",
+]
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+"""A float that must be finite: ``inf``, ``-inf`` and ``NaN`` fail validation (422 naming the field)."""
+
+
+def non_finite_key(value: Any, where: str = "") -> str | None:
+    """Dotted key of the first non-finite float inside a JSON value, or None when all are finite.
+
+    Args:
+        value: A decoded JSON value (dicts, lists, numbers, strings, ...).
+        where: Prefix of the returned key.
+
+    Returns:
+        ``where`` extended by the keys / indices leading to the first ``inf`` or ``NaN``.
+    """
+    if isinstance(value, float):
+        return None if math.isfinite(value) else where
+    if isinstance(value, Mapping):
+        items: Sequence[tuple[Any, Any]] = list(value.items())
+    elif isinstance(value, list | tuple):
+        items = list(enumerate(value))
+    else:
+        return None
+    for key, item in items:
+        found = non_finite_key(item, f"{where}.{key}" if where else str(key))
+        if found is not None:
+            return found
+    return None
+
+
+def _all_finite(value: dict[str, Any]) -> dict[str, Any]:
+    key = non_finite_key(value)
+    if key is not None:
+        raise ValueError(f"{key} must be a finite number")
+    return value
+
+
+FiniteJsonObject = Annotated[dict[str, Any], AfterValidator(_all_finite)]
+"""A free-form JSON object without ``inf`` or ``NaN`` anywhere inside (validated further later)."""
 
 
 class ErrorInfo(BaseModel):

@@ -51,6 +51,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
+from protos.api import FiniteFloat
 from protos.embodiment import FEATURE_KEYPOINT_NAMES, JOINT_NAMES
 from protos.errors import InvalidInput
 from protos.jobs import JobStatus
@@ -65,6 +66,7 @@ __all__ = [
     "MAX_DRAWS_PER_REQUEST",
     "MAX_LENGTH_S",
     "MAX_LOSS_POINTS",
+    "MAX_POSITION_M",
     "MAX_SAMPLES_PER_REQUEST",
     "NPZ_MEDIA_TYPE",
     "PAGE_NPZ_SCHEMA",
@@ -128,11 +130,16 @@ ReturnField = Literal["trajectory", "keypoints", "features"]
 TrainPresetName = Literal["demo", "paper", "tiny"]
 """Training presets (``services.prior.train.TRAIN_PRESETS``; a test keeps the two in step)."""
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Xyz = tuple[Finite, Finite, Finite]
+MAX_POSITION_M = 100.0
+"""Largest constraint coordinate, m, in the start frame: ten seconds (the longest clip) at a
+sprint of 10 m/s; anything farther is out of reach."""
+Finite = FiniteFloat
+Coordinate = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_POSITION_M, le=MAX_POSITION_M)]
+"""One coordinate of a constraint position, m (finite, within :data:`MAX_POSITION_M`)."""
+Xyz = tuple[Coordinate, Coordinate, Coordinate]
 Frame = Annotated[int, Field(ge=0, lt=MAX_FRAMES)]
 """A frame index of the longest clip (200 frames at 20 fps)."""
-_FROZEN = ConfigDict(frozen=True, extra="forbid")
+_FROZEN = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 _ID = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
 """Artifact and job ids (``services.common.artifacts.ARTIFACT_ID_PATTERN``)."""
 
@@ -189,7 +196,7 @@ class ConstraintSpec(BaseModel):
 class SampleRequest(BaseModel):
     """Body of ``POST /v1/samples``."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True, allow_inf_nan=False)
 
     text: str = Field(min_length=1, max_length=512)
     """Text prompt (not blank)."""
@@ -374,7 +381,8 @@ class ModelInfo(BaseModel):
     id: str
     """Id used in requests."""
     path: str
-    """Checkpoint directory."""
+    """Checkpoint directory relative to ``DREAMCTL_HOME`` (``checkpoints/<id>``) or to the data
+    root holding it; the bare directory name for one elsewhere (never an absolute server path)."""
     default: bool
     """Used when a request names no model."""
     step: int

@@ -45,7 +45,14 @@ __all__ = [
 DATASET_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
 """Dataset names: a file-name-safe word of 1–64 characters (it becomes the dataset id)."""
 
-_FROZEN = ConfigDict(frozen=True, extra="forbid")
+_FROZEN = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+"""Request models: immutable, no unknown fields, every float finite (``protos.api.FiniteFloat``)."""
+
+MAX_DISTANCE_M = 10.0
+"""Upper bound of the distance thresholds, m: a body-sized error (the G1 is 1.3 m tall) already
+rejects nothing, so larger limits are typing mistakes."""
+MAX_SOURCE_WEIGHT = 1000.0
+"""Largest sampling weight of a source relative to the others (weights are relative)."""
 
 
 class ProcessingOptions(BaseModel):
@@ -92,17 +99,17 @@ class FilterOptions(BaseModel):
     """Clips whose texts, name or source mention one of these words are excluded before
     retargeting (paper §III-A, PHC's feasibility filter); None = ``texts.DEFAULT_EXCLUDE_KEYWORDS``,
     ``[]`` = keep everything."""
-    max_kp_err_mean_m: float | None = Field(default=0.15, gt=0.0)
+    max_kp_err_mean_m: float | None = Field(default=0.15, gt=0.0, le=MAX_DISTANCE_M)
     """Largest mean distance of the 13 retargeting keypoints to the scaled source, m (demo ≤ 0.12).
     Not applied to robot-native (g1) clips, which have no source."""
-    max_kp_err_max_m: float | None = Field(default=0.75, gt=0.0)
+    max_kp_err_max_m: float | None = Field(default=0.75, gt=0.0, le=MAX_DISTANCE_M)
     """Largest single keypoint distance to the scaled source over the clip, m (demo ≤ 0.56)."""
     max_skate_ratio: float | None = Field(default=0.5, ge=0.0, le=1.0)
     """Largest foot-skating ratio of the robot (``protos.metrics.foot_skating_ratio``)."""
     max_skate_excess: float | None = Field(default=0.25, ge=0.0, le=1.0)
     """Largest skating ratio of the robot minus that of its scaled source: skating the
     retargeting added (demo ≤ 0.17). Not applied to g1 clips."""
-    max_penetration_m: float | None = Field(default=0.05, ge=0.0)
+    max_penetration_m: float | None = Field(default=0.05, ge=0.0, le=MAX_DISTANCE_M)
     """Deepest sole point below the floor, m (demo ≤ 0.007; 5 cm is a sunk foot)."""
     max_limit_violations: int | None = Field(default=0, ge=0)
     """Joint position entries outside the MJCF limits (the solver projects onto them: 0)."""
@@ -168,15 +175,8 @@ class DatasetSource(BaseModel):
     """File, directory or glob (``**`` recurses), absolute or relative to a data root."""
     options: dict[str, Any] = Field(default_factory=dict)
     """``FormatOptions`` of the format (``texts``, ``fps``, ``subject_height``, ...)."""
-    weight: float = Field(default=1.0, gt=0.0)
+    weight: float = Field(default=1.0, gt=0.0, le=MAX_SOURCE_WEIGHT)
     """Sampling weight of this source's windows in training (stored per window)."""
-
-    @field_validator("weight")
-    @classmethod
-    def _finite(cls, value: float) -> float:
-        if not math.isfinite(value):
-            raise ValueError("must be a finite number")
-        return value
 
 
 class CreateDatasetRequest(BaseModel):
@@ -276,7 +276,8 @@ class DatasetStatus(BaseModel):
     """Name given at creation."""
     status: DatasetStatusName
     """``queued`` → ``running`` → ``finalising`` → ``succeeded`` (or ``failed``: finalisation
-    failed; per-file failures alone do not fail a build)."""
+    failed, or no clip was accepted — every item failed or was rejected; per-file failures alone
+    do not fail a build: it succeeds with them listed in ``failures``)."""
     progress: Progress
     """Items done / total."""
     counts: DatasetCounts
@@ -288,7 +289,8 @@ class DatasetStatus(BaseModel):
     error: str | None = None
     """Why finalisation failed, if it did."""
     path: str | None = None
-    """Directory of the finished dataset."""
+    """Directory of the finished dataset, relative to ``DREAMCTL_HOME`` (``datasets/<id>``; no
+    response names an absolute server path)."""
     created_at: datetime
     """When the build was submitted."""
 

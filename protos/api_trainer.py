@@ -2,24 +2,27 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from protos.jobs import JobStatus
-from protos.tasks import TASK_NAMES
+from protos.tasks import TaskName
 
 __all__ = ["CurvePoint", "TrainCurve", "TrainJobRequest", "TrainJobStatus"]
 
 _ID = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
+MAX_LEAD_S = 30.0
+"""Longest lead before t_g, s: three times the longest prior clip (10 s)."""
+LeadS = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=MAX_LEAD_S)]
 
 
 class TrainJobRequest(BaseModel):
     """Body of ``POST /v1/jobs``: exactly one of ``batch_id`` and ``references``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    task: str
+    task: TaskName | Literal["none"]
     """Trainer task: one of ``protos.tasks.TASK_NAMES`` or ``none`` (tracking only)."""
     batch_id: str | None = Field(default=None, pattern=_ID)
     """A reference batch of the prior server (``GET {prior_url}/v1/batches/{id}/trajectories``)."""
@@ -40,11 +43,11 @@ class TrainJobRequest(BaseModel):
     goal_focus: float | None = Field(default=None, ge=0.0, le=1.0)
     """Fraction of episodes started shortly before the clip's t_g (default: the env's, 0: starts
     are failure-adaptive over the whole clip)."""
-    goal_lead_s: tuple[float, float] | None = None
+    goal_lead_s: tuple[LeadS, LeadS] | None = None
     """(lo, hi) lead of those starts before t_g, s (default: the env's, 0.7–2.5)."""
     eval_envs: int = Field(default=0, ge=0, le=1000)
     """After export, evaluate over this many randomised environments (0: no evaluation)."""
-    eval_start_lead_s: float | None = Field(default=None, gt=0.0, le=30.0)
+    eval_start_lead_s: float | None = Field(default=None, gt=0.0, le=MAX_LEAD_S)
     """Evaluation episodes start this long before t_g (default: at the clip's first frame)."""
     video: bool = False
     """With an evaluation, render its first environment's episode (``GET /v1/jobs/{id}/video``)."""
@@ -54,13 +57,6 @@ class TrainJobRequest(BaseModel):
     def _lead(cls, value: tuple[float, float] | None) -> tuple[float, float] | None:
         if value is not None and not 0.0 < value[0] <= value[1] <= 30.0:
             raise ValueError(f"must be 0 < lo <= hi <= 30, got {list(value)}")
-        return value
-
-    @field_validator("task")
-    @classmethod
-    def _known_task(cls, value: str) -> str:
-        if value not in (*TASK_NAMES, "none"):
-            raise ValueError(f"unknown task {value!r} (known: {', '.join((*TASK_NAMES, 'none'))})")
         return value
 
     @model_validator(mode="after")

@@ -33,11 +33,12 @@ import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from protos.api import FiniteJsonObject
 from protos.embodiment import DOF27_JOINT_INDICES, JOINT_NAMES, NUM_JOINTS, G1Embodiment
 from protos.errors import InvalidInput
 from protos.reference_motion import REFERENCE_OFFSETS_S, REFERENCE_ROOT_DIM
@@ -78,6 +79,20 @@ HAND_COMMAND_NAMES: tuple[str, ...] = ("left_hand", "right_hand")
 """The two hand open/close commands that follow the joint actions (paper §III-C)."""
 PolicyFormat = Literal["torchscript", "onnx"]
 """Exported policy file formats."""
+MAX_GAIN = 10_000.0
+"""Largest kp (N·m/rad) or kd (N·m·s/rad) accepted: 100 × the G1's largest kp (≈ 99, armature ×
+(2π·10 Hz)²); the gateway also checks the gains equal the robot's."""
+MAX_SCALE = 1000.0
+"""Largest magnitude of an observation scale, clip, action scale or hand threshold (they are
+O(0.01–100) in practice; bigger values are typing mistakes)."""
+MAX_CONTROL_HZ = 1000.0
+"""Highest policy rate, Hz (the physics runs at 200–500 Hz; the policy at 50 Hz)."""
+_METADATA = ConfigDict(extra="forbid", populate_by_name=True, allow_inf_nan=False)
+"""Metadata arrives in uploads too: no unknown fields, every float finite."""
+Gain = Annotated[float, Field(ge=0.0, le=MAX_GAIN)]
+Scale = Annotated[float, Field(ge=-MAX_SCALE, le=MAX_SCALE)]
+JointPos = Annotated[float, Field(ge=-2 * math.pi, le=2 * math.pi)]
+"""A joint angle, rad (G1 limits lie within ±3.1 rad)."""
 ActionOffset = Literal["default_pose", "reference"]
 """What joint actions are offsets from (:attr:`PolicyMetadata.action_offset`)."""
 METADATA_FILES: dict[PolicyFormat, str] = {"torchscript": "policy.pt.json", "onnx": "policy.onnx.json"}
@@ -125,15 +140,15 @@ def metadata_path_for(policy_path: str | Path) -> Path:
 class ObsTerm(BaseModel):
     """One observation term: ``clip(scale * term(state), -clip, clip)``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     name: str = Field(min_length=1)
     """Term name, a key of :data:`OBSERVATION_TERMS` for the gateway to accept it."""
     size: int = Field(gt=0)
     """Number of values the term contributes."""
-    scale: float = 1.0
+    scale: float = Field(default=1.0, ge=-MAX_SCALE, le=MAX_SCALE)
     """Multiplier applied before clipping (e.g. 0.05 for joint velocities)."""
-    clip: float | None = Field(default=None, gt=0)
+    clip: float | None = Field(default=None, gt=0, le=MAX_SCALE)
     """Symmetric clip after scaling; None = no clip."""
 
 
@@ -162,7 +177,7 @@ def _finite_list(name: str, values: list[float]) -> list[float]:
 class PolicyMetadata(BaseModel):
     """Everything the gateway needs to run an exported policy, and to refuse one that does not fit."""
 
-    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+    model_config = _METADATA
 
     schema_: Literal["dreamctl.policy/1"] = Field(default="dreamctl.policy/1", alias="schema")
     """Always :data:`SCHEMA`."""
@@ -172,7 +187,7 @@ class PolicyMetadata(BaseModel):
     """File format of ``policy_file``."""
     policy_file: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
     """File name of the policy, in the metadata file's directory (no path separators)."""
-    control_hz: float = Field(default=CONTROL_HZ, gt=0)
+    control_hz: float = Field(default=CONTROL_HZ, gt=0, le=MAX_CONTROL_HZ)
     """Rate the policy was trained at, Hz."""
     joint_names: list[str]
     """Order of every per-joint array below; must equal ``embodiment.JOINT_NAMES``."""
@@ -180,15 +195,15 @@ class PolicyMetadata(BaseModel):
     """Joints driven by the action, in action order (27-DoF: all but waist roll/pitch)."""
     hand_command_names: list[str] = Field(default_factory=lambda: list(HAND_COMMAND_NAMES))
     """Hand commands that follow the joint actions."""
-    hand_command_threshold: float = 0.0
+    hand_command_threshold: float = Field(default=0.0, ge=-MAX_SCALE, le=MAX_SCALE)
     """Hand action above this ⇒ close (1), else open (0)."""
-    default_joint_pos: list[float]
+    default_joint_pos: list[JointPos]
     """Default pose, rad, per ``joint_names``; locked joints are held here."""
-    kp: list[float]
+    kp: list[Gain]
     """Position gains used in training, N·m/rad, per ``joint_names``."""
-    kd: list[float]
+    kd: list[Gain]
     """Velocity gains used in training, N·m·s/rad, per ``joint_names``."""
-    action_scale: list[float]
+    action_scale: list[Scale]
     """Per action joint, rad per unit action (a single number is broadcast)."""
     observation: list[ObsTerm] = Field(min_length=1)
     """Ordered observation terms."""
@@ -198,7 +213,7 @@ class PolicyMetadata(BaseModel):
     task_command: TaskCommandSpec | None = None
     """The task interface of an autonomous policy (clock length, target range): the gateway runs
     it from a task command validated against this. None: no task command (e.g. reference tracking)."""
-    meta: dict[str, Any] = Field(default_factory=dict)
+    meta: FiniteJsonObject = Field(default_factory=dict)
     """Free-form provenance (trainer job id, iteration, git revision...)."""
 
     @field_validator("action_scale", mode="before")
@@ -489,7 +504,8 @@ class PolicyInfo(BaseModel):
     format: PolicyFormat
     """File format."""
     metadata_path: str
-    """Absolute path of the metadata file loaded."""
+    """The metadata file loaded: absolute inside the gateway; in API answers relative to
+    ``DREAMCTL_HOME`` (``policies/<id>/policy.pt.json``) or to the data root holding it."""
     sha256: str
     """Hash of the policy file."""
     obs_dim: int

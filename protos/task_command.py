@@ -13,41 +13,54 @@ places the object the command names.
 from __future__ import annotations
 
 import math
+from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from protos.errors import InvalidInput
 
-__all__ = ["TaskCommand", "TaskCommandSpec", "validate_command"]
+__all__ = ["MAX_POSITION_M", "MAX_SKILL_S", "TaskCommand", "TaskCommandSpec", "validate_command"]
+
+MAX_POSITION_M = 100.0
+"""Largest coordinate of a target, m, in the start frame (a skill reaches a few metres; the
+bound only refuses absurd numbers, the trained range is checked by :func:`validate_command`)."""
+MAX_SKILL_S = 3600.0
+"""Longest skill duration, s (the prior's clips are 10 s; an hour is a typing mistake)."""
+
+_CONFIG = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 def _xyz(name: str, value: list[float] | None) -> list[float] | None:
     if value is None:
         return None
-    if len(value) != 3 or not all(math.isfinite(v) for v in value):
-        raise ValueError(f"{name} must be 3 finite numbers (x, y, z in m)")
+    if len(value) != 3 or not all(math.isfinite(v) and abs(v) <= MAX_POSITION_M for v in value):
+        raise ValueError(f"{name} must be 3 finite numbers (x, y, z in m, |v| <= {MAX_POSITION_M:g})")
     return [float(v) for v in value]
+
+
+Coordinate = Annotated[float, Field(ge=-MAX_POSITION_M, le=MAX_POSITION_M)]
+"""One coordinate of a position, m (finite through the models' config)."""
 
 
 class TaskCommandSpec(BaseModel):
     """The task interface of an autonomous policy (in its metadata's ``task_command``)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = _CONFIG
 
-    episode_s: float = Field(gt=0)
+    episode_s: float = Field(gt=0, le=MAX_SKILL_S)
     """T of the ``clock`` observation: the skill's duration, s (the phase t/T rests at 1 after)."""
-    hold_s: float = Field(default=0.0, ge=0)
+    hold_s: float = Field(default=0.0, ge=0, le=MAX_SKILL_S)
     """How long after T the policy was trained to hold its final pose, s."""
-    goal_time_s: float | None = Field(default=None, ge=0)
+    goal_time_s: float | None = Field(default=None, ge=0, le=MAX_SKILL_S)
     """t_g, the interaction time within the skill, s (None: the task has none)."""
     target_object: str | None = None
     """Scene object the command's ``target_pos`` places (e.g. ``target`` for Punch); None = the
     policy takes no target."""
-    target_lower: list[float] | None = None
+    target_lower: list[Coordinate] | None = None
     """(3,) lowest target position the policy was trained on, start frame, m."""
-    target_upper: list[float] | None = None
+    target_upper: list[Coordinate] | None = None
     """(3,) highest target position the policy was trained on, start frame, m."""
-    default_target: list[float] | None = None
+    default_target: list[Coordinate] | None = None
     """(3,) the nominal target (the middle of the training range), start frame, m."""
 
     @field_validator("target_lower", "target_upper", "default_target")
@@ -73,9 +86,9 @@ class TaskCommandSpec(BaseModel):
 class TaskCommand(BaseModel):
     """Body of a task command (``POST /v1/control/start`` ``{"command": ...}`` or Zenoh)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = _CONFIG
 
-    target_pos: list[float] | None = None
+    target_pos: list[Coordinate] | None = Field(default=None, min_length=3, max_length=3)
     """(3,) the goal position in the start frame, m (Punch: where the right wrist should land)."""
 
     @field_validator("target_pos")

@@ -20,6 +20,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from protos.api import FiniteJsonObject
 from protos.embodiment import FEATURE_KEYPOINT_NAMES
 
 __all__ = [
@@ -377,8 +378,8 @@ class FilterSpec(BaseModel):
 
     name: str
     """Registered filter name, e.g. ``target_error``."""
-    params: dict[str, Any] = Field(default_factory=dict)
-    """Overrides of the filter's documented parameters."""
+    params: FiniteJsonObject = Field(default_factory=dict)
+    """Overrides of the filter's documented parameters (no ``inf`` or ``NaN`` inside)."""
 
 
 class TaskInstance(BaseModel):

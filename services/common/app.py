@@ -23,8 +23,17 @@ What the shell provides:
 - request bodies over ``settings.max_request_bytes`` → 413, by Content-Length or by counting the
   streamed bytes (a route may set FastAPI's ``max_body_size`` lower, not higher);
 - with ``settings.api_token`` set, POST/PUT/PATCH/DELETE need ``Authorization: Bearer <token>``
-  (else 401 with ``WWW-Authenticate: Bearer``); reads stay open unless a route adds
-  ``RequireToken``;
+  (else 401 with ``WWW-Authenticate: Bearer``); with ``settings.api_read_token`` set, every read
+  under ``/v1`` needs the read token (or the API token), except the paths the service names in
+  ``public_reads`` (static descriptions, e.g. the prior's task templates). ``/healthz``,
+  ``/metrics``, ``/docs`` and ``/openapi.json`` stay open; without a read token reads stay open
+  unless a route adds ``RequireToken``. The OpenAPI document declares the bearer scheme on exactly
+  the operations that need it;
+- a 405 lists every method of the path in ``Allow`` (Starlette names only the first route's);
+- no absolute server path in a JSON response: routes name files by ids and relative paths
+  (:func:`services.common.settings.public_path`), and ``RedactPathsMiddleware`` replaces the
+  home, data roots and user home directory by ``$DREAMCTL_HOME``, ``<data root>`` and ``~`` in
+  whatever else a body quotes (an exception text naming a file);
 - every error as :class:`protos.api.ErrorBody`: 422 ``validation_error`` naming the first bad
   field, 422 ``invalid_input`` for :class:`protos.errors.InvalidInput`, HTTP exceptions with their
   status, and 500 ``internal_error`` (traceback logged, never sent) for anything else.
@@ -38,12 +47,15 @@ from __future__ import annotations
 import importlib.metadata
 import inspect
 import logging
+import re
 import threading
 from collections.abc import Awaitable, Callable, Sequence
 from http import HTTPStatus
+from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 from fastapi import APIRouter, Depends, FastAPI, Request, Response
+from fastapi import Path as FastAPIPath
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -55,24 +67,29 @@ from prometheus_client import (
     generate_latest,
 )
 from starlette.exceptions import HTTPException
+from starlette.routing import compile_path
 from starlette.types import Lifespan
 
 from protos.api import ErrorBody, Health
 from protos.errors import InvalidInput
+from services.common.artifacts import ARTIFACT_ID_PATTERN
 from services.common.middleware import (
     MUTATING_METHODS,
     BearerAuthMiddleware,
     BodyLimitMiddleware,
     CatchAllMiddleware,
     MetricsMiddleware,
+    RedactPathsMiddleware,
     bearer_token_error,
     error_response,
 )
 from services.common.settings import CommonSettings
 
 __all__ = [
+    "API_PREFIX",
     "ERROR_RESPONSES",
     "MUTATING_METHODS",
+    "ArtifactIdPath",
     "MetricsRegistryDep",
     "Readiness",
     "RequireToken",
@@ -82,6 +99,7 @@ __all__ = [
     "get_metrics_registry",
     "get_settings",
     "metrics_registry",
+    "read_guard",
     "require_token",
     "settings_dependency",
     "store_service",
@@ -152,8 +170,31 @@ async def _on_invalid_input(request: Request, exc: Exception) -> Response:
     return error_response(422, str(exc), code="invalid_input", field=exc.field)
 
 
+def _allowed_methods(request: Request, given: str) -> str:
+    """Every method the app accepts at this request's path, for a 405's ``Allow``.
+
+    Starlette names the methods of the first route whose path matched; the methods of every
+    OpenAPI path template matching the request are added (HEAD wherever GET is).
+    """
+    templates: list[tuple[re.Pattern[str], set[str]]] | None = getattr(request.app.state, "allow", None)
+    if templates is None:
+        paths = request.app.openapi().get("paths", {})
+        templates = [(compile_path(p)[0], {m.upper() for m in ops}) for p, ops in paths.items()]
+        request.app.state.allow = templates
+    methods = {m.strip().upper() for m in given.split(",") if m.strip()}
+    for regex, declared in templates:
+        if regex.match(request.url.path):
+            methods |= declared
+    if "GET" in methods:
+        methods.add("HEAD")
+    return ", ".join(sorted(methods))
+
+
 async def _on_http_exception(request: Request, exc: Exception) -> Response:
     assert isinstance(exc, HTTPException)
+    if exc.status_code == 405:
+        headers = dict(exc.headers or {})
+        exc.headers = {**headers, "Allow": _allowed_methods(request, headers.get("Allow", ""))}
     detail: Any = exc.detail
     if isinstance(detail, dict):
         message = str(detail.get("message", HTTPStatus(exc.status_code).phrase))
@@ -217,6 +258,74 @@ MetricsRegistryDep = Annotated[CollectorRegistry, Depends(get_metrics_registry)]
 """The app's Prometheus registry, as a route parameter."""
 RequireToken = Annotated[None, Depends(require_token)]
 """Add ``_: RequireToken`` to a read route that must not stay open."""
+ArtifactIdPath = Annotated[
+    str,
+    FastAPIPath(
+        pattern=f"^{ARTIFACT_ID_PATTERN.pattern}$",
+        description="An artifact or job id: 1-128 of A-Z a-z 0-9 . _ -, starting alphanumeric.",
+    ),
+]
+"""A path parameter holding an artifact or job id, its pattern in the OpenAPI document (so a
+malformed id is a 422 naming ``path.<name>``, and every id the schema allows reaches the route)."""
+
+
+# --- reads and the OpenAPI security declaration -------------------------------------------------
+
+API_PREFIX = "/v1"
+"""Where the service routers are mounted; reads under it are what the read token guards."""
+_BEARER_SCHEME = "HTTPBearer"
+"""Name of the bearer scheme in the OpenAPI document (FastAPI's name for ``HTTPBearer``)."""
+
+
+def read_guard(public_reads: Sequence[str]) -> Callable[[str], bool]:
+    """Whether a read of a path needs the read token: any path under ``/v1`` but ``public_reads``.
+
+    Args:
+        public_reads: Paths (and everything below them) that stay open, e.g. ``"/v1/tasks"``.
+    """
+    public = tuple(p.rstrip("/") for p in public_reads)
+
+    def guarded(path: str) -> bool:
+        if path != API_PREFIX and not path.startswith(API_PREFIX + "/"):
+            return False
+        if ".." in path.split("/"):
+            return True
+        return not any(path == p or path.startswith(p + "/") for p in public)
+
+    return guarded
+
+
+def _declare_security(
+    schema: dict[str, Any], settings: CommonSettings, guarded: Callable[[str], bool]
+) -> None:
+    """Mark the operations that need a bearer token with ``security`` (what clients and fuzzers read)."""
+    marked = False
+    for path, operations in schema.get("paths", {}).items():
+        for method, operation in operations.items():
+            if not isinstance(operation, dict):
+                continue
+            needs = (
+                settings.api_token is not None
+                if method.upper() in MUTATING_METHODS
+                else settings.api_read_token is not None and guarded(path)
+            )
+            if needs:
+                operation["security"] = [{_BEARER_SCHEME: []}]
+                marked = True
+    if marked:
+        schemes = schema.setdefault("components", {}).setdefault("securitySchemes", {})
+        schemes.setdefault(_BEARER_SCHEME, {"type": "http", "scheme": "bearer"})
+        schemes[_BEARER_SCHEME]["description"] = (
+            "DREAMCTL_API_TOKEN on mutating routes; DREAMCTL_API_READ_TOKEN (or the API token) on reads"
+        )
+
+
+def _server_directories(settings: CommonSettings) -> list[tuple[str, str]]:
+    """Directories no response may name, with their placeholders (``RedactPathsMiddleware``)."""
+    pairs = [(str(root), "<data root>") for root in settings.data_roots]
+    pairs.append((str(settings.home), "$DREAMCTL_HOME"))
+    user_home = str(Path.home())
+    return [*pairs, (user_home, "~")]
 
 
 # --- factory ------------------------------------------------------------------------------------
@@ -248,6 +357,7 @@ def create_app(
     *,
     readiness: Readiness | None = None,
     lifespan: Lifespan[FastAPI] | None = None,
+    public_reads: Sequence[str] = (),
 ) -> FastAPI:
     """Build a service's FastAPI app with the shared shell described in the module docstring.
 
@@ -258,6 +368,8 @@ def create_app(
         version: Reported API version; defaults to the installed ``dreamctl`` version.
         readiness: Optional check behind ``/healthz``; keep it fast.
         lifespan: Optional FastAPI lifespan (start-up / shut-down of queues, models, ...).
+        public_reads: Paths under ``/v1`` whose reads stay open with a read token: static
+            descriptions shipped with the code, never artifacts or job status.
 
     Returns:
         The app, ready for uvicorn.
@@ -283,11 +395,27 @@ def create_app(
         return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
 
     for router in routers:
-        app.include_router(router, prefix="/v1", responses=ERROR_RESPONSES)
+        app.include_router(router, prefix=API_PREFIX, responses=ERROR_RESPONSES)
 
+    guarded = read_guard(public_reads)
+    plain_openapi = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            _declare_security(plain_openapi(), settings, guarded)
+        return app.openapi_schema or plain_openapi()
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+    app.add_middleware(RedactPathsMiddleware, replacements=_server_directories(settings))
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_request_bytes)
-    if settings.api_token is not None:
-        app.add_middleware(BearerAuthMiddleware, token=settings.api_token)
+    if settings.api_token is not None or settings.api_read_token is not None:
+        app.add_middleware(
+            BearerAuthMiddleware,
+            token=settings.api_token,
+            read_token=settings.api_read_token,
+            guarded_read=guarded,
+        )
     app.add_middleware(CatchAllMiddleware)
     app.add_middleware(MetricsMiddleware, fastapi_app=app, registry=registry)
     return app

@@ -10,11 +10,12 @@ in exception groups.
 from __future__ import annotations
 
 import hmac
+import json
 import logging
 import re
 import time
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from http import HTTPStatus
 from typing import Any
 
@@ -34,6 +35,7 @@ __all__ = [
     "BodyLimitMiddleware",
     "CatchAllMiddleware",
     "MetricsMiddleware",
+    "RedactPathsMiddleware",
     "bearer_token_error",
     "error_response",
 ]
@@ -128,14 +130,25 @@ def _too_large(limit: int) -> Response:
     return error_response(413, f"request body exceeds the limit of {limit} bytes")
 
 
-def bearer_token_error(authorization: str | None, expected: SecretStr) -> str | None:
-    """Why ``authorization`` does not carry the expected bearer token, or None when it does."""
+def bearer_token_error(
+    authorization: str | None, expected: SecretStr, *also: SecretStr | None, name: str = "DREAMCTL_API_TOKEN"
+) -> str | None:
+    """Why ``authorization`` carries none of the expected bearer tokens, or None when it does.
+
+    Args:
+        authorization: The ``Authorization`` header, if any.
+        expected: The token to accept.
+        also: Further tokens to accept (None entries are skipped).
+        name: The variable to name in the message of a missing token.
+    """
     scheme, _, token = (authorization or "").partition(" ")
     if scheme.lower() != "bearer" or not token.strip():
-        return "missing bearer token (send 'Authorization: Bearer <DREAMCTL_API_TOKEN>')"
-    if not hmac.compare_digest(token.strip().encode(), expected.get_secret_value().encode()):
-        return "invalid bearer token"
-    return None
+        return f"missing bearer token (send 'Authorization: Bearer <{name}>')"
+    sent = token.strip().encode()
+    accepted = [expected, *(t for t in also if t is not None)]
+    # compare with every token (no early exit), so the time taken does not tell which one was close
+    matches = [hmac.compare_digest(sent, t.get_secret_value().encode()) for t in accepted]
+    return None if any(matches) else "invalid bearer token"
 
 
 def _unauthorized(reason: str) -> Response:
@@ -143,18 +156,102 @@ def _unauthorized(reason: str) -> Response:
 
 
 class BearerAuthMiddleware:
-    """401 for mutating requests without the configured bearer token."""
+    """401 for requests without a configured bearer token.
 
-    def __init__(self, app: ASGIApp, token: SecretStr) -> None:
-        self.app, self.token = app, token
+    Mutating methods need ``token`` (when set). With ``read_token`` set, every other request whose
+    path ``guarded_read`` accepts needs ``read_token`` or ``token``; the check runs before routing,
+    so a guessed id answers 401 whether it exists or not.
+
+    Args:
+        app: The wrapped app.
+        token: ``DREAMCTL_API_TOKEN``: guards POST/PUT/PATCH/DELETE; also accepted for reads.
+        read_token: ``DREAMCTL_API_READ_TOKEN``: guards reads of the paths ``guarded_read`` names.
+        guarded_read: Whether a read of this request path needs a token.
+    """
+
+    def __init__(
+        self,
+        app: ASGIApp,
+        token: SecretStr | None,
+        read_token: SecretStr | None = None,
+        guarded_read: Callable[[str], bool] | None = None,
+    ) -> None:
+        self.app, self.token, self.read_token = app, token, read_token
+        self.guarded_read = guarded_read or (lambda path: False)
+
+    def _reason(self, scope: Scope) -> str | None:
+        authorization = Headers(scope=scope).get("authorization")
+        if scope["method"] in MUTATING_METHODS:
+            return None if self.token is None else bearer_token_error(authorization, self.token)
+        if self.read_token is None or not self.guarded_read(scope["path"]):
+            return None
+        return bearer_token_error(authorization, self.read_token, self.token, name="DREAMCTL_API_READ_TOKEN")
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         """Handle one ASGI connection."""
-        if scope["type"] == "http" and scope["method"] in MUTATING_METHODS:
-            reason = bearer_token_error(Headers(scope=scope).get("authorization"), self.token)
+        if scope["type"] == "http":
+            reason = self._reason(scope)
             if reason is not None:
                 return await _unauthorized(reason)(scope, receive, send)
         await self.app(scope, receive, send)
+
+
+class RedactPathsMiddleware:
+    """Replace server directories in JSON response bodies by placeholders (a safety net).
+
+    Responses name files by ids and relative paths (``settings.public_path``); this catches the
+    rest, e.g. an exception text quoting a file: each of ``replacements`` (longest first) is
+    replaced in every ``application/json`` body, raw and as JSON escapes it. Other bodies (npz,
+    zip, gif) pass untouched; a body that had been streamed in parts is buffered first.
+
+    Args:
+        app: The wrapped app.
+        replacements: ``(server directory, placeholder)`` pairs, e.g. ``("/srv/home", "$DREAMCTL_HOME")``.
+    """
+
+    def __init__(self, app: ASGIApp, replacements: Sequence[tuple[str, str]]) -> None:
+        self.app = app
+        pairs: dict[bytes, bytes] = {}
+        for directory, placeholder in replacements:
+            if len(directory.rstrip("/")) < 2:  # "/" itself would redact every path
+                continue
+            for form in (directory.encode(), json.dumps(directory)[1:-1].encode()):
+                pairs.setdefault(form, placeholder.encode())
+        self.pairs = sorted(pairs.items(), key=lambda kv: -len(kv[0]))
+
+    def _redact(self, body: bytes) -> bytes:
+        for needle, placeholder in self.pairs:
+            body = body.replace(needle, placeholder)
+        return body
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """Handle one ASGI connection."""
+        if scope["type"] != "http" or not self.pairs:
+            return await self.app(scope, receive, send)
+        start: Message | None = None
+        parts: list[bytes] = []
+
+        async def redacting_send(message: Message) -> None:
+            nonlocal start
+            if message["type"] == "http.response.start":
+                content_type = Headers(raw=message.get("headers", [])).get("content-type", "")
+                if not content_type.startswith("application/json"):
+                    return await send(message)
+                start = message
+                return None
+            if start is None or message["type"] != "http.response.body":
+                return await send(message)
+            parts.append(message.get("body", b""))
+            if message.get("more_body", False):
+                return None
+            body = self._redact(b"".join(parts))
+            headers = [(k, v) for k, v in start.get("headers", []) if k.lower() != b"content-length"]
+            headers.append((b"content-length", str(len(body)).encode()))
+            await send({**start, "headers": headers})
+            await send({"type": "http.response.body", "body": body})
+            return None
+
+        await self.app(scope, receive, redacting_send)
 
 
 class CatchAllMiddleware:

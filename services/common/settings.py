@@ -57,6 +57,7 @@ __all__ = [
     "LogLevel",
     "clear_settings_cache",
     "load_settings",
+    "public_path",
     "resolve_data_path",
     "resolve_data_paths",
 ]
@@ -104,6 +105,14 @@ class CommonSettings(BaseSettings):
     """Bearer token required on mutating HTTP methods; ``None`` leaves them open.
     Env ``DREAMCTL_API_TOKEN``; at least :data:`MIN_TOKEN_LENGTH` characters, no whitespace."""
 
+    api_read_token: SecretStr | None = Field(
+        default=None, validation_alias=AliasChoices("DREAMCTL_API_READ_TOKEN")
+    )
+    """Bearer token required on reads of artifacts and status (every ``/v1`` GET but a service's
+    static descriptions; ``api_token`` is accepted too); ``None`` leaves reads open. ``/healthz``,
+    ``/metrics``, ``/docs`` and ``/openapi.json`` stay open either way. Env
+    ``DREAMCTL_API_READ_TOKEN``; the same rules as ``api_token``."""
+
     log_level: LogLevel = Field(default="INFO", validation_alias=AliasChoices("DREAMCTL_LOG_LEVEL"))
     """Root log level. Env ``DREAMCTL_LOG_LEVEL``."""
 
@@ -131,7 +140,7 @@ class CommonSettings(BaseSettings):
             raise ValueError("must start with redis://, rediss:// or unix://")
         return value
 
-    @field_validator("api_token")
+    @field_validator("api_token", "api_read_token")
     @classmethod
     def _token_strength(cls, value: SecretStr | None) -> SecretStr | None:
         if value is None:
@@ -296,3 +305,24 @@ def resolve_data_paths(settings: CommonSettings, user_path: str, field: str) -> 
         if not _confined(match, settings.data_roots):
             raise InvalidInput(field, f"{user_path!r} matches {match}, outside the data roots")
     return matches
+
+
+def public_path(settings: CommonSettings, path: Path | str) -> str:
+    """How an API response names a server-side file: never by its absolute path.
+
+    Args:
+        settings: Supplies ``home`` and ``data_roots``.
+        path: A file or directory on the server.
+
+    Returns:
+        The POSIX path relative to a data root holding it (as requests name inputs), else
+        relative to ``DREAMCTL_HOME`` (``datasets/<id>``, ``policies/<id>/policy.pt.json``), else
+        the bare file name.
+    """
+    resolved = _absolute(Path(path))
+    for root in settings.data_roots:
+        if resolved.is_relative_to(root):
+            return resolved.relative_to(root).as_posix() or "."
+    if resolved.is_relative_to(settings.home):
+        return resolved.relative_to(settings.home).as_posix() or "."
+    return resolved.name

@@ -44,11 +44,11 @@ from protos.api_prior import (
 )
 from protos.embodiment import JOINT_NAMES
 from protos.motion import FEATURE_FPS
+from services.common.app import ArtifactIdPath, metrics_registry, settings_dependency, store_service
 from services.common.app import create_app as create_service_app
-from services.common.app import metrics_registry, settings_dependency, store_service
-from services.common.artifacts import ArtifactStore, validate_artifact_id
+from services.common.artifacts import ArtifactStore
 from services.common.redis_server import connect
-from services.common.settings import load_settings
+from services.common.settings import load_settings, public_path
 from services.prior.batcher import DynamicBatcher, QueueFull
 from services.prior.batches import BatchesService
 from services.prior.config import PriorSettings
@@ -71,6 +71,10 @@ from services.prior.web import mount_web, robot_router
 __all__ = ["create_app", "router"]
 
 SettingsDep = Annotated[PriorSettings, Depends(settings_dependency(PriorSettings))]
+
+PUBLIC_READS = ("/v1/tasks", "/v1/robot")
+"""Reads that stay open with ``DREAMCTL_API_READ_TOKEN``: the task templates and the G1 model ship
+with the code (no artifact, no job status); the page needs them before a token is entered."""
 
 
 def get_registry(request: Request) -> ModelRegistry:
@@ -113,9 +117,10 @@ _NPZ_RESPONSE: dict[int | str, dict[str, Any]] = {200: {"content": {NPZ_MEDIA_TY
 
 
 @router.get("/models", response_model=ModelList, tags=["models"])
-def list_models(registry: RegistryDep) -> ModelList:
-    """Registered checkpoints; the first is the default."""
-    return ModelList(models=registry.info())
+def list_models(registry: RegistryDep, settings: SettingsDep) -> ModelList:
+    """Registered checkpoints; the first is the default (paths relative, ``ModelInfo.path``)."""
+    infos = registry.info()
+    return ModelList(models=[m.model_copy(update={"path": public_path(settings, m.path)}) for m in infos])
 
 
 def _task_info(t: TaskTemplate) -> TaskInfo:
@@ -205,9 +210,8 @@ def _not_found(bid: str) -> HTTPException:
 
 
 @router.get("/batches/{batch_id}", response_model=BatchStatus, tags=["batches"])
-def get_batch(batch_id: str, service: BatchesDep, request: Request) -> BatchStatus:
+def get_batch(batch_id: ArtifactIdPath, service: BatchesDep, request: Request) -> BatchStatus:
     """Progress, acceptance rate and per-filter rejection counts."""
-    validate_artifact_id(batch_id, "batch_id")
     try:
         status = service.status(batch_id)
     except KeyError:
@@ -224,14 +228,13 @@ def get_batch(batch_id: str, service: BatchesDep, request: Request) -> BatchStat
     responses={**_NPZ_RESPONSE, 409: {"model": ErrorBody, "description": "Conflict"}},
 )
 def get_batch_trajectories(
-    batch_id: str,
+    batch_id: ArtifactIdPath,
     service: BatchesDep,
     request: Request,
     offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
     limit: Annotated[int, Query(ge=1, le=100)] = 20,
 ) -> Response:
     """A page of a finished batch's accepted trajectories (JSON, or npz for ``Accept: application/x-npz``)."""
-    validate_artifact_id(batch_id, "batch_id")
     try:
         total, rows = service.page(batch_id, offset, limit)
     except KeyError:
@@ -292,9 +295,8 @@ def create_training(body: PriorTrainRequest, service: TrainingsDep, response: Re
 @router.get(
     "/trainings/{job_id}", response_model=PriorTrainStatus, tags=["trainings"], responses=_TRAINING_NOT_FOUND
 )
-def get_training(job_id: str, service: TrainingsDep) -> PriorTrainStatus:
+def get_training(job_id: ArtifactIdPath, service: TrainingsDep) -> PriorTrainStatus:
     """Status, step, latest loss and the (subsampled) loss curve of a training."""
-    validate_artifact_id(job_id, "job_id")
     try:
         return service.status(job_id)
     except KeyError:
@@ -304,9 +306,8 @@ def get_training(job_id: str, service: TrainingsDep) -> PriorTrainStatus:
 @router.delete(
     "/trainings/{job_id}", response_model=PriorTrainStatus, tags=["trainings"], responses=_TRAINING_NOT_FOUND
 )
-def cancel_training(job_id: str, service: TrainingsDep) -> PriorTrainStatus:
+def cancel_training(job_id: ArtifactIdPath, service: TrainingsDep) -> PriorTrainStatus:
     """Cancel a queued or running training (its worker saves a checkpoint and stops)."""
-    validate_artifact_id(job_id, "job_id")
     try:
         service.cancel(job_id)
         return service.status(job_id)
@@ -429,7 +430,14 @@ def create_app(settings: PriorSettings | None = None) -> FastAPI:
         import torch
 
         torch.set_num_threads(settings.torch_threads)
-    app = create_service_app("prior", settings, [router, robot_router], readiness=ready, lifespan=lifespan)
+    app = create_service_app(
+        "prior",
+        settings,
+        [router, robot_router],
+        readiness=ready,
+        lifespan=lifespan,
+        public_reads=PUBLIC_READS,
+    )
     mount_web(app)
     app.state.registry = registry
     app.state.prior_metrics = _metrics(app)

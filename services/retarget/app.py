@@ -14,9 +14,8 @@ from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request, Respons
 
 from protos.api import ErrorBody
 from protos.api_retarget import CreateDatasetRequest, CreateDatasetResponse, DatasetList, DatasetStatus
+from services.common.app import ArtifactIdPath, settings_dependency, store_service
 from services.common.app import create_app as create_service_app
-from services.common.app import settings_dependency, store_service
-from services.common.artifacts import validate_artifact_id
 from services.common.redis_server import connect
 from services.common.settings import load_settings
 from services.retarget.builds import DatasetExists, DatasetsService
@@ -64,9 +63,8 @@ def list_datasets(service: ServiceDep) -> DatasetList:
 
 
 @router.get("/{dataset_id}", response_model=DatasetStatus)
-def get_dataset(dataset_id: str, service: ServiceDep) -> DatasetStatus:
+def get_dataset(dataset_id: ArtifactIdPath, service: ServiceDep) -> DatasetStatus:
     """Status, progress, counts and failures of one build."""
-    validate_artifact_id(dataset_id, "dataset_id")
     try:
         return service.status(dataset_id)
     except KeyError:

@@ -39,7 +39,7 @@ from protos.errors import InvalidInput
 from protos.jobs import ACTIVE_STATUSES, JobStatus
 from services.common.artifacts import ArtifactKind, ArtifactStore, atomic_write_json
 from services.common.queue import JobQueue
-from services.common.settings import CommonSettings, resolve_data_path, resolve_data_paths
+from services.common.settings import CommonSettings, public_path, resolve_data_path, resolve_data_paths
 from services.retarget.formats import FormatOptions, expand_paths, get_format
 from services.retarget.items import (
     ItemSpec,
@@ -280,7 +280,7 @@ class DatasetsService:
                 counts=DatasetCounts(**manifest["counts"]),
                 failures=[ItemFailure(**f) for f in manifest["failures"]] if details else [],
                 rejected=[ClipRejection(**r) for r in manifest["rejected"]] if details else [],
-                path=str(final),
+                path=public_path(self.settings, final),
             )
         done_ids = {int(x) for x in self.redis.smembers(self._key(dataset_id, "done"))}
         counts = {_text(k): int(v) for k, v in self.redis.hgetall(self._key(dataset_id, "counts")).items()}

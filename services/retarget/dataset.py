@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from protos.api_retarget import DatasetOptions, SplitOptions
+from protos.errors import InvalidInput
 from protos.motion import FEATURE_DIM, FEATURE_FPS, feature_statistics
 from protos.robot_dataset import DATASET_SCHEMA, SPLITS, RobotSpaceDataset, RobotSpaceSample
 from services.common.artifacts import ArtifactKind, ArtifactStore, atomic_write_json, sha256
@@ -42,6 +43,22 @@ __all__ = [
     "finalise_dataset",
     "split_of",
 ]
+
+
+def _require_clips(summaries: Sequence[Mapping[str, Any]]) -> None:
+    """Refuse to commit a dataset without a single accepted clip (it could train nothing)."""
+    totals = _zero_counts()
+    for summary in summaries:
+        _add(totals, summary["counts"])
+    if totals["clips"]:
+        return
+    failures = [f for s in summaries for f in s["failures"]]
+    first = f"; first: {failures[0]['source_id']}: {failures[0]['reason']}" if failures else ""
+    raise InvalidInput(
+        "sources",
+        f"no clip was accepted: {totals['failed']} file(s) or clip(s) failed and {totals['rejected']} "
+        f"clip(s) were rejected by the filters, of {len(summaries)} item(s){first}",
+    )
 
 
 def split_of(source_id: str, options: SplitOptions) -> str:
@@ -78,12 +95,17 @@ def finalise_dataset(
 
     Returns:
         The dataset directory. If it was committed before, it is kept as it is.
+
+    Raises:
+        InvalidInput: No clip was accepted (every item failed, or the filters rejected every
+            clip): nothing is committed and the build ends ``failed``, with the reasons.
     """
     dataset_id = str(record["id"])
     final = store.path(ArtifactKind.DATASETS, dataset_id)
     if final.exists():
         return final
     options = DatasetOptions.model_validate(record["request"].get("options", {}))
+    _require_clips([summarise(meta, options.filters) for meta, _ in items])
     totals, per_source = _zero_counts(), [_zero_counts() for _ in record["request"]["sources"]]
     split_counts = {s: {"sources": 0, "windows": 0, "frames": 0} for s in SPLITS}
     clips: list[dict[str, Any]] = []

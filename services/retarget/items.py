@@ -28,6 +28,7 @@ from typing import Any
 
 from pydantic import TypeAdapter, ValidationError
 
+from protos.api import non_finite_key
 from protos.api_retarget import ClipRejection, FilterOptions, ItemFailure, ProcessingOptions, RejectReason
 from protos.errors import InvalidInput
 from protos.human import HumanClip
@@ -124,6 +125,9 @@ def parse_retarget_config(
         InvalidInput: Unknown or ill-typed field, or values the retargeter cannot use (named
             ``<field>.<key>``).
     """
+    bad = non_finite_key(dict(overrides or {}))
+    if bad is not None:
+        raise InvalidInput(f"{field}.{bad}", "must be a finite number")
     merged = _merge(retarget_config_dict(RetargetConfig()), dict(overrides or {}), field)
     try:
         config = _RETARGET.validate_python(merged)

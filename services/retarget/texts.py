@@ -91,7 +91,7 @@ list (neither paper publishes its list); configurable via ``exclusion_reason(key
 class TextOptions(BaseModel):
     """How readers attach texts to clips (part of ``FormatOptions``)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     sidecar: bool = True
     """Read ``<stem>.json`` / ``<stem>.txt`` next to each clip file (``read_sidecar_texts``)."""

@@ -19,6 +19,7 @@ from protos.policy import PolicyInfo, PolicyLoadRequest
 from protos.robot import GatewayMode, GatewayStatus
 from protos.task_command import TaskCommand
 from services.common.app import create_app, metrics_registry, settings_dependency
+from services.common.settings import public_path
 from services.robot_gateway.config import GatewaySettings
 from services.robot_gateway.gateway import Gateway, GatewayConflict
 from services.robot_gateway.service import GatewayCollector, open_gateway, resolve_policy_request
@@ -64,12 +65,16 @@ status = APIRouter(tags=["status"])
 
 @policies.post("", responses={409: {"description": "The loop is active"}})
 def load_policy(body: PolicyLoadRequest, gateway: GatewayDep, settings: SettingsDep) -> PolicyInfo:
-    """Load a policy by artifact id, by path, or from an inline upload; refuse a mismatched one."""
-    path = resolve_policy_request(body, settings)
+    """Load a policy by artifact id, by path, or from an inline upload; refuse a mismatched one.
+
+    An upload is checked against the robot before it is stored: a refused one leaves no files.
+    """
+    path = resolve_policy_request(body, settings, check=gateway.check_policy)
     try:
-        return gateway.load_policy(path)
+        info = gateway.load_policy(path)
     except GatewayConflict as exc:
         raise _conflict(exc) from None
+    return info.model_copy(update={"metadata_path": public_path(settings, info.metadata_path)})
 
 
 @control.post(

@@ -175,6 +175,14 @@ class Gateway:
 
     # ------------------------------------------------------------------ requests (any thread)
 
+    def check_policy(self, path: Path) -> PolicyInfo:
+        """Load and check a policy against the robot without selecting it.
+
+        Raises:
+            InvalidInput: The policy is invalid or does not match the robot.
+        """
+        return load_policy(path, self.robot, self.settings.control_hz).info
+
     def load_policy(self, path: Path) -> PolicyInfo:
         """Load, check and select a policy (only while idle or damping).
 

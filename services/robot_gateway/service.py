@@ -6,8 +6,9 @@ import base64
 import binascii
 import contextlib
 import hashlib
+import json
 import logging
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import zenoh
@@ -74,7 +75,12 @@ def open_gateway(settings: GatewaySettings, session: zenoh.Session | None = None
             session.close()
 
 
-def _store_upload(request: PolicyLoadRequest, store: ArtifactStore) -> Path:
+def _store_upload(request: PolicyLoadRequest, store: ArtifactStore, check: Callable[[Path], object]) -> Path:
+    """Store an inline policy as ``policies/upload-<hash>/`` once ``check`` accepted it.
+
+    The id hashes the policy file and its metadata, so an upload with other metadata is another
+    artifact. The files are checked in the staging directory: a rejected upload leaves nothing.
+    """
     upload = request.upload
     assert upload is not None
     try:
@@ -82,30 +88,42 @@ def _store_upload(request: PolicyLoadRequest, store: ArtifactStore) -> Path:
     except (binascii.Error, ValueError):
         raise InvalidInput("upload.data_base64", "is not valid base64") from None
     fmt = upload.metadata.format
-    artifact_id = f"upload-{hashlib.sha256(data).hexdigest()[:16]}"
+    meta = upload.metadata.model_copy(update={"policy_file": _POLICY_FILE[fmt]})
+    digest = hashlib.sha256(data)
+    digest.update(json.dumps(meta.model_dump(mode="json", by_alias=True), sort_keys=True).encode())
+    artifact_id = f"upload-{digest.hexdigest()[:16]}"
     if not store.exists(ArtifactKind.POLICIES, artifact_id):
-        meta = upload.metadata.model_copy(update={"policy_file": _POLICY_FILE[fmt]})
-        with store.staging(ArtifactKind.POLICIES, artifact_id) as tmp:
+        with store.staging(ArtifactKind.POLICIES, artifact_id) as tmp:  # removed if check raises
             (tmp / _POLICY_FILE[fmt]).write_bytes(data)
             meta.save(tmp / METADATA_FILES[fmt])
+            check(tmp / METADATA_FILES[fmt])
     return store.path(ArtifactKind.POLICIES, artifact_id) / METADATA_FILES[fmt]
 
 
-def resolve_policy_request(request: PolicyLoadRequest, settings: GatewaySettings) -> Path:
+def resolve_policy_request(
+    request: PolicyLoadRequest, settings: GatewaySettings, check: Callable[[Path], object] | None = None
+) -> Path:
     """The metadata file (or artifact directory) a ``POST /v1/policies`` body names.
 
+    Args:
+        request: The body.
+        settings: Gateway settings (home, data roots).
+        check: Validates an uploaded policy before it is stored (raises ``InvalidInput``), e.g.
+            ``policy_runner.load_policy`` against the robot; None stores it unchecked.
+
     Raises:
-        InvalidInput: Unknown artifact, a path outside the data roots, bad base64.
+        InvalidInput: Unknown artifact, a path outside the data roots, bad base64, or an upload
+            ``check`` refused (then nothing is stored).
     """
     store = ArtifactStore.from_settings(settings)
     if request.artifact_id is not None:
         path = store.path(ArtifactKind.POLICIES, request.artifact_id)
         if not path.exists():
-            raise InvalidInput("artifact_id", f"no policy artifact {request.artifact_id!r} in {store.root}")
+            raise InvalidInput("artifact_id", f"no policy artifact {request.artifact_id!r}")
         return path
     if request.path is not None:
         return resolve_data_path(settings, request.path, "path")
-    return _store_upload(request, store)
+    return _store_upload(request, store, check or (lambda _: None))
 
 
 class GatewayCollector(Collector):

@@ -14,9 +14,8 @@ from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, 
 
 from protos.api import ErrorBody
 from protos.api_trainer import TrainCurve, TrainJobRequest, TrainJobStatus
+from services.common.app import ArtifactIdPath, settings_dependency, store_service
 from services.common.app import create_app as create_service_app
-from services.common.app import settings_dependency, store_service
-from services.common.artifacts import validate_artifact_id
 from services.common.redis_server import connect
 from services.common.settings import load_settings
 from services.trainer.config import TrainerSettings
@@ -59,9 +58,8 @@ def submit_job(body: TrainJobRequest, jobs: JobsDep) -> TrainJobStatus:
 
 
 @router.get("/{job_id}", response_model=TrainJobStatus, responses=_NOT_FOUND)
-def get_job(job_id: str, jobs: JobsDep) -> TrainJobStatus:
+def get_job(job_id: ArtifactIdPath, jobs: JobsDep) -> TrainJobStatus:
     """Status, iteration, reward and success ratio of a job."""
-    validate_artifact_id(job_id, "job_id")
     try:
         return jobs.status(job_id)
     except KeyError:
@@ -73,9 +71,8 @@ def get_job(job_id: str, jobs: JobsDep) -> TrainJobStatus:
     response_class=Response,
     responses=_POLICY_RESPONSES,
 )
-def download_policy(job_id: str, jobs: JobsDep) -> Response:
+def download_policy(job_id: ArtifactIdPath, jobs: JobsDep) -> Response:
     """The exported policy directory as a zip (policy.pt, policy.onnx, their .json, reference.npz)."""
-    validate_artifact_id(job_id, "job_id")
     try:
         data = jobs.policy_archive(job_id)
     except KeyError:
@@ -91,10 +88,9 @@ def download_policy(job_id: str, jobs: JobsDep) -> Response:
 
 @router.get("/{job_id}/curve", response_model=TrainCurve, responses=_NOT_FOUND)
 def get_curve(
-    job_id: str, jobs: JobsDep, max_points: Annotated[int, Query(ge=2, le=10_000)] = 200
+    job_id: ArtifactIdPath, jobs: JobsDep, max_points: Annotated[int, Query(ge=2, le=10_000)] = 200
 ) -> TrainCurve:
     """The learning curve (reward, success ratio, control error per iteration), subsampled."""
-    validate_artifact_id(job_id, "job_id")
     try:
         return jobs.curve(job_id, max_points)
     except KeyError:
@@ -106,9 +102,8 @@ def get_curve(
     response_class=Response,
     responses={200: {"content": {"image/gif": {}}}, 409: {"model": ErrorBody}, **_NOT_FOUND},
 )
-def download_video(job_id: str, jobs: JobsDep) -> Response:
+def download_video(job_id: ArtifactIdPath, jobs: JobsDep) -> Response:
     """The evaluation rollout GIF (a job submitted with ``video: true``, once it finished)."""
-    validate_artifact_id(job_id, "job_id")
     if jobs.get(job_id) is None:
         raise _missing(job_id)
     path = jobs.video_path(job_id)
@@ -120,9 +115,8 @@ def download_video(job_id: str, jobs: JobsDep) -> Response:
 
 
 @router.delete("/{job_id}", response_model=TrainJobStatus, responses=_NOT_FOUND)
-def cancel_job(job_id: str, jobs: JobsDep) -> TrainJobStatus:
+def cancel_job(job_id: ArtifactIdPath, jobs: JobsDep) -> TrainJobStatus:
     """Cancel a queued or running job."""
-    validate_artifact_id(job_id, "job_id")
     try:
         jobs.cancel(job_id)
         return jobs.status(job_id)

@@ -13,8 +13,10 @@ from fastapi.testclient import TestClient
 from protos.policy import PolicyFormat, PolicyMetadata
 from services.robot_gateway.app import create_gateway_app
 from services.robot_gateway.config import GatewaySettings
+from tests.api_checks import forbid_server_paths
 
 TOKEN = "app-test-token-0123456789"
+READ_TOKEN = "app-read-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
@@ -28,7 +30,7 @@ def client(tmp_path: Path, robot_id: str, exported_policy: dict[PolicyFormat, Pa
         api_token=TOKEN,
     )
     with TestClient(create_gateway_app(settings)) as test_client:
-        yield test_client
+        yield forbid_server_paths(test_client, tmp_path, exported_policy["torchscript"].parent)
 
 
 def test_status_and_metrics_are_open(client: TestClient) -> None:
@@ -57,7 +59,7 @@ def test_load_by_artifact_path_and_upload(
     upload = {"metadata": meta.model_dump(by_alias=True), "data_base64": data}
     response = client.post("/v1/policies", json={"upload": upload}, headers=AUTH)
     assert response.status_code == 200, response.text
-    assert "/policies/upload-" in response.json()["metadata_path"]
+    assert response.json()["metadata_path"].startswith("policies/upload-")  # relative to the home
     assert client.get("/v1/status").json()["policy"].startswith("none (policy.onnx.json")
 
 
@@ -76,13 +78,40 @@ def test_bad_policy_requests(client: TestClient, body: dict[str, object], status
     assert response.json()["error"]["field"].startswith(field)
 
 
-def test_mismatched_policy_is_refused(client: TestClient, exported_policy: dict[PolicyFormat, Path]) -> None:
+def test_mismatched_policy_is_refused(
+    client: TestClient, exported_policy: dict[PolicyFormat, Path], tmp_path: Path
+) -> None:
+    home = tmp_path / "home"
     meta = PolicyMetadata.load(exported_policy["torchscript"]).model_copy(update={"kp": [1.0] * 29})
     data = base64.b64encode((exported_policy["torchscript"].parent / "policy.pt").read_bytes()).decode()
     upload = {"metadata": meta.model_dump(by_alias=True), "data_base64": data}
     response = client.post("/v1/policies", json={"upload": upload}, headers=AUTH)
     assert response.status_code == 422
     assert response.json()["error"]["field"] == "metadata.kp"
+    policies = home / "policies"
+    assert sorted(p.name for p in policies.iterdir()) == ["job-7"]  # the refused upload left nothing
+    # the same file with the right metadata is another artifact, accepted and stored
+    good = PolicyMetadata.load(exported_policy["torchscript"]).model_dump(by_alias=True)
+    response = client.post("/v1/policies", json={"upload": {**upload, "metadata": good}}, headers=AUTH)
+    assert response.status_code == 200, response.text
+    assert len([p for p in policies.iterdir() if p.name.startswith("upload-")]) == 1
+
+
+def test_read_token_guards_status(tmp_path: Path, robot_id: str) -> None:
+    settings = GatewaySettings(
+        robot_id=robot_id, home=tmp_path / "home", api_token=TOKEN, api_read_token=READ_TOKEN
+    )
+    with TestClient(create_gateway_app(settings)) as client:
+        assert client.get("/v1/status").status_code == 401
+        assert (
+            client.get("/v1/status", headers={"Authorization": "Bearer nope-0123456789abcdef"}).status_code
+            == 401
+        )
+        for token in (READ_TOKEN, TOKEN):
+            assert client.get("/v1/status", headers={"Authorization": f"Bearer {token}"}).status_code == 200
+        assert client.get("/healthz").status_code == 200 and client.get("/metrics").status_code == 200
+        read_only = {"Authorization": f"Bearer {READ_TOKEN}"}
+        assert client.post("/v1/control/estop", headers=read_only).status_code == 401  # reads only
 
 
 def test_control_conflicts(client: TestClient) -> None:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -20,6 +20,13 @@ __all__ = ["FloorRule", "FormatOptions", "UpAxis", "XsensFitConfig"]
 UpAxis = Literal["y", "z"]
 FloorRule = Literal["lowest_foot", "file"]
 
+_OPTIONS = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+"""Options come from API bodies: immutable, no unknown fields, every float finite."""
+MAX_FPS = 10_000.0
+"""Highest accepted frame rate, Hz (optical mocap records at most a few kHz; Xsens at 240 Hz)."""
+MAX_WEIGHT = 1e6
+"""Upper bound of the fit's weights and priors (relative weights; larger ones are typing mistakes)."""
+
 
 class XsensFitConfig(BaseModel):
     """The Xsens → SMPL fit (paper Eq. 2) and its confidence weights ``w``.
@@ -28,9 +35,9 @@ class XsensFitConfig(BaseModel):
     names); joints not listed get ``default_weight``.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = _OPTIONS
 
-    weights: dict[str, float] = Field(
+    weights: dict[str, Annotated[float, Field(ge=0.0, le=MAX_WEIGHT)]] = Field(
         default_factory=lambda: {
             "left_wrist": 2.0,
             "right_wrist": 2.0,
@@ -53,17 +60,17 @@ class XsensFitConfig(BaseModel):
     )
     """Confidence weight per SMPL joint: high on wrists, knees, ankles (paper §III-A: reliable);
     low on pelvis and hips, whose Xsens definition differs most from SMPL's."""
-    default_weight: float = Field(default=0.3, ge=0.0)
+    default_weight: float = Field(default=0.3, ge=0.0, le=MAX_WEIGHT)
     """Weight of joints absent from ``weights`` (spine, collars)."""
     num_betas: int = Field(default=10, ge=0, le=16)
     """Shape coefficients fitted once per clip (0 = the paper's Eq. 2 exactly: pose and root only,
     mean shape). Fitting shape lets SMPL's limbs reach the subject's keypoints."""
-    beta_prior: float = Field(default=1e-4, ge=0.0)
+    beta_prior: float = Field(default=1e-4, ge=0.0, le=MAX_WEIGHT)
     """Weight of ``||betas||²`` against the squared distance errors, m² (keeps the shape near the
     mean where distances say little)."""
-    pose_prior: float = Field(default=1e-6, ge=0.0)
+    pose_prior: float = Field(default=1e-6, ge=0.0, le=MAX_WEIGHT)
     """Weight of ``||θ||²`` (picks zero twist where positions do not determine it)."""
-    fit_fps: float | None = Field(default=30.0, gt=0.0)
+    fit_fps: float | None = Field(default=30.0, gt=0.0, le=MAX_FPS)
     """Observations are resampled to this rate before fitting (Xsens records 240 Hz; the prior
     runs at 20 fps). None fits every frame."""
     chunk_frames: int = Field(default=64, ge=1)
@@ -72,7 +79,7 @@ class XsensFitConfig(BaseModel):
     """Adam iterations per batch before Gauss-Newton. 0 by default: the bone-aligned initial
     guess is already close, and Levenberg-Marquardt converges from it in a few steps (sub-mm on
     exact data); raise it for inputs far from any SMPL pose."""
-    adam_lr: float = Field(default=0.01, gt=0.0)
+    adam_lr: float = Field(default=0.01, gt=0.0, le=10.0)
     """Adam step size (cosine-decayed to a tenth), rad (pose) / m (translation)."""
     gn_steps: int = Field(default=20, ge=0)
     """Levenberg-Marquardt (damped Gauss-Newton) iterations per frame."""
@@ -84,7 +91,7 @@ class FormatOptions(BaseModel):
     Build from untrusted input with ``FormatOptions.parse`` (raises ``InvalidInput``).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = _OPTIONS
 
     body_model: Path | None = None
     """SMPL-H / SMPL-X body model ``.npz`` (keys ``v_template``, ``shapedirs``, ``J_regressor``,
@@ -94,10 +101,10 @@ class FormatOptions(BaseModel):
     default map. bvh, xsens."""
     texts: TextOptions = Field(default_factory=TextOptions)
     """Sidecar texts and keyword retrieval (``services.retarget.texts``). All human formats."""
-    fps: float | None = Field(default=None, gt=0.0)
+    fps: float | None = Field(default=None, gt=0.0, le=MAX_FPS)
     """Frame rate override, Hz, for files whose rate is missing or wrong. All formats (g1: only
     where the file stores none, e.g. OmniRetarget; a contradicting value is an error)."""
-    unit_scale: float | None = Field(default=None, gt=0.0)
+    unit_scale: float | None = Field(default=None, gt=0.0, le=1000.0)
     """Metres per file unit; None = the format's default (bvh 0.01: centimetres, as LAFAN1;
     others 1.0). bvh, xsens, mocap53, humanml3d, intermimic (amass: the body model's units)."""
     up_axis: UpAxis | None = None
