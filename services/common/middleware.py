@@ -213,16 +213,18 @@ class RedactPathsMiddleware:
         self.app = app
         pairs: dict[bytes, bytes] = {}
         for directory, placeholder in replacements:
-            if len(directory.rstrip("/")) < 2:  # "/" itself would redact every path
+            directory = directory.rstrip("/")
+            if len(directory) < 2:  # "/" itself would redact every path
                 continue
             for form in (directory.encode(), json.dumps(directory)[1:-1].encode()):
                 pairs.setdefault(form, placeholder.encode())
-        self.pairs = sorted(pairs.items(), key=lambda kv: -len(kv[0]))
+        self.pairs = pairs
+        needles = sorted(pairs, key=len, reverse=True)  # the longest first: a root inside the home
+        # whole path components only: "<home>/data" is not the start of "<home>/datasets"
+        self.pattern = re.compile(b"(" + b"|".join(map(re.escape, needles)) + rb")(?![A-Za-z0-9._-])")
 
     def _redact(self, body: bytes) -> bytes:
-        for needle, placeholder in self.pairs:
-            body = body.replace(needle, placeholder)
-        return body
+        return self.pattern.sub(lambda m: self.pairs[m.group(1)], body)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         """Handle one ASGI connection."""

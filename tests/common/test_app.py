@@ -26,6 +26,7 @@ from services.common.app import (
 from services.common.settings import CommonSettings
 
 TOKEN = "s3cret-token-0123456789"
+READ_TOKEN = "read-only-token-0123456789"
 LIMIT = 1024
 
 
@@ -45,6 +46,23 @@ router = APIRouter(tags=["test"])
 @router.post("/items")
 async def create_item(item: Item, settings: SettingsDep) -> dict[str, Any]:
     return {"name": item.name, "n": len(item.constraints), "home": str(settings.home)}
+
+
+@router.get("/items")
+async def list_items() -> dict[str, list[str]]:
+    return {"items": []}
+
+
+@router.get("/catalogue")
+async def catalogue() -> dict[str, list[str]]:
+    return {"entries": ["static", "description"]}
+
+
+@router.get("/where")
+async def where(settings: SettingsDep) -> dict[str, str]:
+    raise InvalidInput(
+        "body.path", f"cannot read {settings.home / 'datasets' / 'x'} (under {settings.data_roots[0]})"
+    )
 
 
 @router.get("/items/{item_id}")
@@ -79,9 +97,12 @@ async def count(registry: MetricsRegistryDep) -> dict[str, bool]:
     return {"same": registry is not None}
 
 
-def make_app(tmp_path: Path, token: str | None = None, **kwargs: Any) -> FastAPI:
+def make_app(
+    tmp_path: Path, token: str | None = None, read_token: str | None = None, **kwargs: Any
+) -> FastAPI:
     secret = SecretStr(token) if token else None
-    settings = CommonSettings(home=tmp_path, api_token=secret, max_request_bytes=LIMIT)
+    read = SecretStr(read_token) if read_token else None
+    settings = CommonSettings(home=tmp_path, api_token=secret, api_read_token=read, max_request_bytes=LIMIT)
     return create_app("test", settings, [router], version="1.2.3", **kwargs)
 
 
@@ -232,8 +253,59 @@ def test_invalid_input_and_http_exceptions(app: FastAPI) -> None:
     assert error_of(missing)["code"] == "not_found" and "missing" in error_of(missing)["message"]
     assert error_of(call(app, "GET", "/nowhere"))["code"] == "not_found"
     not_allowed = call(app, "DELETE", "/v1/items/abc")
-    assert not_allowed.status_code == 405 and "GET" in not_allowed.headers["allow"]
+    assert not_allowed.status_code == 405 and not_allowed.headers["allow"] == "GET, HEAD"
     assert error_of(not_allowed)["code"] == "method_not_allowed"
+    # two routes share /v1/items (GET and POST): the 405 names both, not only the first route's
+    for method in ("OPTIONS", "PUT", "DELETE"):
+        response = call(app, method, "/v1/items")
+        assert response.status_code == 405 and response.headers["allow"] == "GET, HEAD, POST", method
+
+
+def test_read_token_guards_reads_under_v1(tmp_path: Path) -> None:
+    app = make_app(tmp_path, token=TOKEN, read_token=READ_TOKEN, public_reads=("/v1/catalogue",))
+    for url in ("/v1/items/abc", "/v1/items", "/v1/items/missing", "/v1/nothing-here"):
+        response = call(app, "GET", url)
+        assert response.status_code == 401, url  # before routing: a guessed id learns nothing
+        assert response.headers["www-authenticate"].startswith("Bearer")
+        assert "DREAMCTL_API_READ_TOKEN" in error_of(response)["message"]
+        wrong = call(app, "GET", url, headers={"Authorization": "Bearer wrong-token-0123456789"})
+        assert wrong.status_code == 401 and error_of(wrong)["message"] == "invalid bearer token"
+    for token in (READ_TOKEN, TOKEN):  # the API token reads too
+        assert (
+            call(app, "GET", "/v1/items/abc", headers={"Authorization": f"Bearer {token}"}).status_code == 200
+        )
+    for url in ("/healthz", "/metrics", "/openapi.json", "/docs", "/v1/catalogue"):
+        assert call(app, "GET", url).status_code == 200, url
+    assert call(app, "GET", "/v1/catalogue/../items").status_code == 401
+    read_only = {"Authorization": f"Bearer {READ_TOKEN}"}
+    assert call(app, "POST", "/v1/items", json={"name": "walk"}, headers=read_only).status_code == 401
+    # without a read token reads stay open, as before
+    assert call(make_app(tmp_path, token=TOKEN), "GET", "/v1/items/abc").status_code == 200
+    only_reads = make_app(tmp_path, read_token=READ_TOKEN)
+    assert call(only_reads, "GET", "/v1/items/abc").status_code == 401
+    assert call(only_reads, "POST", "/v1/items", json={"name": "walk"}).status_code == 200
+
+
+def test_openapi_declares_security_where_a_token_is_needed(tmp_path: Path) -> None:
+    def secured(app: FastAPI) -> set[str]:
+        paths = call(app, "GET", "/openapi.json").json()["paths"]
+        return {f"{m.upper()} {p}" for p, ops in paths.items() for m, op in ops.items() if op.get("security")}
+
+    assert secured(make_app(tmp_path)) == {"GET /v1/private"}  # RequireToken declares its own
+    writes = {"POST /v1/items", "POST /v1/raw", "POST /v1/invalid", "POST /v1/count"}
+    assert secured(make_app(tmp_path, token=TOKEN)) == writes | {"GET /v1/private"}
+    both = secured(make_app(tmp_path, token=TOKEN, read_token=READ_TOKEN, public_reads=("/v1/catalogue",)))
+    reads = {"GET /v1/items", "GET /v1/items/{item_id}", "GET /v1/boom", "GET /v1/private", "GET /v1/where"}
+    assert both == writes | reads  # not /healthz, /metrics, /v1/catalogue
+
+
+def test_server_directories_never_reach_a_response(tmp_path: Path) -> None:
+    response = call(make_app(tmp_path), "GET", "/v1/where")
+    assert response.status_code == 422
+    message = error_of(response)["message"]
+    assert str(tmp_path) not in response.text and str(Path.home()) not in response.text
+    assert message == "body.path: cannot read $DREAMCTL_HOME/datasets/x (under <data root>)"
+    assert int(response.headers["content-length"]) == len(response.content)
 
 
 def test_unexpected_exception_is_uniform_500(app: FastAPI, caplog: pytest.LogCaptureFixture) -> None:

@@ -14,6 +14,7 @@ from services.common.settings import (
     CommonSettings,
     clear_settings_cache,
     load_settings,
+    public_path,
     resolve_data_path,
     resolve_data_paths,
 )
@@ -101,6 +102,8 @@ def test_token_with_whitespace_refused() -> None:
         ("DREAMCTL_LOG_LEVEL", "chatty"),
         ("DREAMCTL_DATA_ROOTS", "/"),
         ("REDIS_URL", "http://localhost:6379"),
+        ("DREAMCTL_API_READ_TOKEN", "short-secret"),
+        ("DREAMCTL_API_READ_TOKEN", "0123456789 abcdefgh"),
     ],
 )
 def test_unsafe_values_refused(monkeypatch: pytest.MonkeyPatch, name: str, value: str) -> None:
@@ -199,3 +202,17 @@ def test_malformed_refused(roots: tuple[CommonSettings, Path, Path, Path]) -> No
             resolve_data_path(roots[0], bad, "path")
     with pytest.raises(InvalidInput, match="does not exist"):
         resolve_data_paths(roots[0], "amass/nope.npz", "path")
+
+
+def test_read_token_from_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("DREAMCTL_API_READ_TOKEN", TOKEN)
+    settings = load_settings()
+    assert settings.api_read_token is not None and settings.api_read_token.get_secret_value() == TOKEN
+    assert TOKEN not in repr(settings)
+
+
+def test_public_path_is_never_absolute(tmp_path: Path) -> None:
+    settings = CommonSettings(home=tmp_path / "home", data_roots=[tmp_path / "data"])
+    assert public_path(settings, tmp_path / "home" / "datasets" / "demo") == "datasets/demo"
+    assert public_path(settings, tmp_path / "data" / "omomo" / "a.pt") == "omomo/a.pt"
+    assert public_path(settings, "/opt/elsewhere/model") == "model"
