@@ -3,7 +3,7 @@
 ``forbid_server_paths(client, home, *roots)`` installs a response hook on an httpx (or FastAPI
 ``TestClient``) client: every JSON response it receives is walked, and the test fails when a
 string in it contains one of the given server directories or the user's home directory, or is
-itself an absolute path (starts with ``/`` and is not an API URL such as ``/v1/jobs/x/policy``).
+itself an absolute path (starts with ``/`` and is not one of the services' URLs, :data:`API_SEGMENTS`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,10 @@ from typing import Any
 
 import httpx
 
-__all__ = ["forbid_server_paths", "server_paths_in"]
+__all__ = ["API_SEGMENTS", "forbid_server_paths", "server_paths_in"]
+
+API_SEGMENTS = frozenset({"v1", "healthz", "metrics", "docs", "redoc", "openapi.json", "static", ""})
+"""First path segments of the services' own URLs (``/v1/jobs/x/policy``): not server files."""
 
 
 def _strings(value: Any) -> Iterator[str]:
@@ -33,7 +36,8 @@ def server_paths_in(body: Any, directories: list[str]) -> list[str]:
     """The strings of a decoded JSON body that name a server directory or an absolute path."""
     found = []
     for text in _strings(body):
-        absolute = text.startswith("/") and not text.startswith(("/v1/", "/v1?"))
+        first = text[1:].split("/", 1)[0].split("?", 1)[0]
+        absolute = text.startswith("/") and first not in API_SEGMENTS
         if absolute or any(d in text for d in directories):
             found.append(text)
     return found

@@ -18,6 +18,7 @@ from services.common.redis_server import ensure_embedded, stop_embedded
 from services.retarget.app import create_app
 from services.retarget.builds import DatasetsService
 from services.retarget.worker import RetargetHandler
+from tests.api_checks import forbid_server_paths
 from tests.retarget.build_fixtures import build_request, enable_test_cache, make_subset, settings_for
 
 G1_ONLY: dict[str, Any] = {"sources": [{"format": "g1", "path": "g1/*.npz"}]}
@@ -35,7 +36,8 @@ def env(tmp_path_factory: pytest.TempPathFactory, demo_dir: Path) -> Iterator[di
 
 @pytest.fixture
 def client(env: dict[str, Path]) -> TestClient:
-    return TestClient(create_app(settings_for(env["home"], env["root"], f"t{uuid.uuid4().hex[:8]}")))
+    app = create_app(settings_for(env["home"], env["root"], f"t{uuid.uuid4().hex[:8]}"))
+    return forbid_server_paths(TestClient(app), env["home"], env["root"])
 
 
 def _edit(path: str, value: Any) -> dict[str, Any]:
@@ -119,7 +121,28 @@ def test_same_file_twice_and_malformed_json(client: TestClient) -> None:
 def test_unknown_and_invalid_dataset_ids(client: TestClient) -> None:
     assert client.get("/v1/datasets/nope").status_code == 404
     bad = client.get("/v1/datasets/-x")
-    assert bad.status_code == 422 and bad.json()["error"]["field"] == "dataset_id"
+    assert bad.status_code == 422 and bad.json()["error"]["field"] == "path.dataset_id"
+
+
+@pytest.mark.parametrize("number", ["1e999", "-1e999", "Infinity", "NaN"])
+@pytest.mark.parametrize(
+    "field",
+    [
+        "sources.0.options.fps",
+        "sources.0.weight",
+        "options.filters.max_penetration_m",
+        "options.split.train",
+        "sources.0.options.xsens.adam_lr",
+        "options.retarget.solver.lr_q",
+    ],
+)
+def test_non_finite_numbers_get_422_naming_the_field(client: TestClient, number: str, field: str) -> None:
+    """``1e999`` reads as inf in Python's json; before, fps = inf reached the build record: a 500."""
+    marker = 123456.789
+    text = json.dumps(_edit(field, marker)).replace(str(marker), number)
+    response = client.post("/v1/datasets", content=text, headers={"content-type": "application/json"})
+    assert response.status_code == 422, response.text
+    assert response.json()["error"]["field"] == f"body.{field}", response.json()
 
 
 def test_token_required_for_post(env: dict[str, Path]) -> None:
@@ -174,7 +197,7 @@ def test_build_through_the_api_with_an_in_process_worker(client: TestClient) -> 
     assert listing["g1-only"]["status"] == "succeeded" and listing["g1-only"]["rejected"] == []
 
 
-def test_a_lost_item_still_finalises_with_its_failure(client: TestClient) -> None:
+def test_a_lost_item_still_finalises_with_its_failure(client: TestClient, env: dict[str, Path]) -> None:
     created = client.post("/v1/datasets", json={"name": "lossy", **G1_ONLY}).json()
     assert created["items"] == 2
     service = client.app.state.datasets  # type: ignore[attr-defined]
@@ -187,8 +210,29 @@ def test_a_lost_item_still_finalises_with_its_failure(client: TestClient) -> Non
     (failure,) = status["failures"]
     assert failure["source_id"] == "g1:g1/motion_crawl_slope.npz" and "cancelled" in failure["reason"]
     assert service.queue.get("lossy.finalise").status == JobStatus.SUCCEEDED
-    manifest = json.loads((Path(status["path"]) / "manifest.json").read_text())
+    assert status["path"] == "datasets/lossy"  # relative to the home, never an absolute path
+    manifest = json.loads((env["home"] / status["path"] / "manifest.json").read_text())
     assert manifest["failures"] == status["failures"]
+
+
+def test_a_build_whose_every_item_failed_is_failed(client: TestClient, env: dict[str, Path]) -> None:
+    body = {"name": "all-bad", "sources": [{"format": "intermimic", "path": "bad/*.pt"}]}
+    assert client.post("/v1/datasets", json=body).json()["items"] == 2
+    service = client.app.state.datasets  # type: ignore[attr-defined]
+
+    def final() -> bool:
+        return client.get("/v1/datasets/all-bad").json()["status"] in ("succeeded", "failed")
+
+    _drain(service, RetargetHandler(service), final)
+    status = client.get("/v1/datasets/all-bad").json()
+    assert status["status"] == "failed", status
+    assert "no clip was accepted" in status["error"] and status["path"] is None
+    assert {f["source_id"] for f in status["failures"]} == {
+        "intermimic:bad/corrupt.pt",
+        "intermimic:bad/empty.pt",
+    }
+    assert status["counts"]["failed"] == 2 and status["counts"]["clips"] == 0
+    assert not (env["home"] / "datasets" / "all-bad").exists()  # nothing committed
 
 
 def test_openapi_and_health(client: TestClient) -> None:
