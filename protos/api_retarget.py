@@ -35,12 +35,16 @@ __all__ = [
     "DatasetStatus",
     "DatasetStatusName",
     "FilterOptions",
+    "FormatName",
     "ItemFailure",
     "ProcessingOptions",
     "Progress",
     "RejectReason",
     "SplitOptions",
 ]
+
+FormatName = Literal["amass", "bvh", "g1", "humanml3d", "intermimic", "mocap53", "xsens"]
+"""Ingest formats (``services.retarget.formats.FORMATS``; a test keeps the two in step)."""
 
 DATASET_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
 """Dataset names: a file-name-safe word of 1–64 characters (it becomes the dataset id)."""
@@ -169,7 +173,7 @@ class DatasetSource(BaseModel):
 
     model_config = _FROZEN
 
-    format: str = Field(min_length=1, max_length=64)
+    format: FormatName
     """Registered format name (``services.retarget.formats.FORMATS``)."""
     path: str = Field(min_length=1, max_length=4096)
     """File, directory or glob (``**`` recurses), absolute or relative to a data root."""

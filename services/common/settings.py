@@ -234,7 +234,18 @@ def _confined(path: Path, roots: list[Path]) -> bool:
 
 
 def _resolve(settings: CommonSettings, user_path: str, field: str) -> tuple[Path, str]:
-    """Resolved, confined literal prefix of ``user_path`` and its glob tail."""
+    """Resolved, confined literal prefix of ``user_path`` and its glob tail.
+
+    An OS error on the way (a name over the file system's 255-byte limit, a loop of symlinks)
+    is bad input too: :class:`InvalidInput` naming ``field``, never a 500.
+    """
+    try:
+        return _resolve_unchecked(settings, user_path, field)
+    except OSError as exc:
+        raise InvalidInput(field, f"{user_path[:80]!r} cannot be resolved ({exc.strerror})") from None
+
+
+def _resolve_unchecked(settings: CommonSettings, user_path: str, field: str) -> tuple[Path, str]:
     if not user_path.strip():
         raise InvalidInput(field, "must be a non-empty path")
     if "\x00" in user_path:
@@ -299,8 +310,11 @@ def resolve_data_paths(settings: CommonSettings, user_path: str, field: str) -> 
         if not prefix.exists():
             raise InvalidInput(field, f"{user_path!r} does not exist")
         return [prefix]
-    found = glob.glob(tail, root_dir=prefix, recursive=True)
-    matches = sorted({(prefix / match).resolve() for match in found})
+    try:
+        found = glob.glob(tail, root_dir=prefix, recursive=True)
+        matches = sorted({(prefix / match).resolve() for match in found})
+    except OSError as exc:
+        raise InvalidInput(field, f"{user_path[:80]!r} cannot be expanded ({exc.strerror})") from None
     for match in matches:
         if not _confined(match, settings.data_roots):
             raise InvalidInput(field, f"{user_path!r} matches {match}, outside the data roots")

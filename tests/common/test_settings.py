@@ -216,3 +216,12 @@ def test_public_path_is_never_absolute(tmp_path: Path) -> None:
     assert public_path(settings, tmp_path / "home" / "datasets" / "demo") == "datasets/demo"
     assert public_path(settings, tmp_path / "data" / "omomo" / "a.pt") == "omomo/a.pt"
     assert public_path(settings, "/opt/elsewhere/model") == "model"
+
+
+def test_os_errors_are_bad_input(tmp_path: Path) -> None:
+    """A name over the 255-byte limit made ``stat`` raise ENAMETOOLONG: a 500 found by schemathesis."""
+    settings = CommonSettings(home=tmp_path, data_roots=[tmp_path])
+    for user_path in ("0" * 300, f"{'x' * 300}/*.npz", f"a/{'y' * 300}"):
+        with pytest.raises(InvalidInput) as info:
+            resolve_data_paths(settings, user_path, "body.path")
+        assert info.value.field == "body.path"

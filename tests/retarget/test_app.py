@@ -7,16 +7,18 @@ import json
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import pytest
 from fastapi.testclient import TestClient
 
+from protos.api_retarget import FormatName
 from protos.jobs import JobStatus
 from services.common.queue import Worker
 from services.common.redis_server import ensure_embedded, stop_embedded
 from services.retarget.app import create_app
 from services.retarget.builds import DatasetsService
+from services.retarget.formats import FORMATS
 from services.retarget.worker import RetargetHandler
 from tests.api_checks import forbid_server_paths
 from tests.retarget.build_fixtures import build_request, enable_test_cache, make_subset, settings_for
@@ -58,7 +60,7 @@ def _edit(path: str, value: Any) -> dict[str, Any]:
 _DELETE = object()
 
 BAD_REQUESTS = [
-    ("unknown format", _edit("sources.0.format", "fbx"), "body.sources.0.format", "unknown format"),
+    ("unknown format", _edit("sources.0.format", "fbx"), "body.sources.0.format", "'intermimic'"),
     (
         "path outside roots",
         _edit("sources.1.path", "/etc/*"),
@@ -233,6 +235,10 @@ def test_a_build_whose_every_item_failed_is_failed(client: TestClient, env: dict
     }
     assert status["counts"]["failed"] == 2 and status["counts"]["clips"] == 0
     assert not (env["home"] / "datasets" / "all-bad").exists()  # nothing committed
+
+
+def test_format_names_match_the_registry() -> None:
+    assert set(get_args(FormatName)) == set(FORMATS)
 
 
 def test_openapi_and_health(client: TestClient) -> None:
