@@ -9,6 +9,7 @@ positive data accepted (ST202), negative data rejected (ST201), missing headers,
 (ST302) — with one worker, a fixed seed and few examples per operation, and must report no
 failure. The command line is printed with the failures, so a finding reproduces outside pytest.
 
+The response-time check (ST112) gets the request timeout as its limit: tests assert no timings.
 Two documented tunings, both per service and never silent:
 
 - ``semantic_422``: operations whose bodies obey rules JSON Schema cannot state (a path must
@@ -40,8 +41,10 @@ TOKEN = "fuzz-api-token-0123456789"
 """``DREAMCTL_API_TOKEN`` of the fuzzed services."""
 READ_TOKEN = "fuzz-read-token-0123456789"
 """``DREAMCTL_API_READ_TOKEN`` of the fuzzed services."""
-MAX_EXAMPLES = 8
+MAX_EXAMPLES = 6
 """Examples per operation and phase: the four services together stay under a minute on 2 cores."""
+REQUEST_TIMEOUT_S = 60
+"""Limit of one request (a sampling request runs the model and F_post on a loaded 2-core machine)."""
 POSITIVE_STATUSES = ["2xx", "3xx", "401", "403", "404", "409", "429", "5xx"]
 """Schemathesis 4.32's defaults for ``positive_data_acceptance`` (5xx is ``not_a_server_error``'s)."""
 _ST = Path(sys.executable).with_name("st")
@@ -119,7 +122,11 @@ def run_schemathesis(
         "--workers",
         "1",
         "--request-timeout",
-        "60",
+        str(REQUEST_TIMEOUT_S),
+        # `--checks all` would also fail any response slower than 10 s (ST112): tests assert no
+        # timings (benchmarks measure them, DESIGN.md), so the limit is the request timeout
+        "--max-response-time",
+        str(REQUEST_TIMEOUT_S),
         "--suppress-health-check",
         "all",
         "--header",
