@@ -5,7 +5,7 @@ name: dreamctl
 
 x-dreamctl: &dreamctl
   build: { context: ., dockerfile: deploy/Dockerfile.cpu }
-  env_file: [deploy/.env]   # DREAMCTL_API_TOKEN: mutating routes need it; only /healthz is open
+  env_file: [deploy/.env]   # DREAMCTL_API_TOKEN guards mutations, DREAMCTL_API_READ_TOKEN reads (docs/api.md#authentication)
   volumes: [artifacts:/data]
   restart: unless-stopped
 

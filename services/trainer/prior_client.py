@@ -34,8 +34,13 @@ MAX_PAGES = 10_000
 """Guard against a server whose pagination never ends."""
 
 
-def fetch_batch(prior_url: str, batch_id: str, cache_root: Path, timeout_s: float = 30.0) -> Path:
+def fetch_batch(
+    prior_url: str, batch_id: str, cache_root: Path, timeout_s: float = 30.0, token: str | None = None
+) -> Path:
     """Download batch ``batch_id`` into ``cache_root/<batch_id>/`` (or reuse it); returns the directory.
+
+    ``token`` is sent as ``Authorization: Bearer <token>`` (a prior with ``DREAMCTL_API_READ_TOKEN``
+    set answers reads of its batches only with it).
 
     Raises:
         InvalidInput: Unknown (404) or unfinished batch, a malformed page, or an unreachable server.
@@ -46,7 +51,8 @@ def fetch_batch(prior_url: str, batch_id: str, cache_root: Path, timeout_s: floa
         return out
     out.mkdir(parents=True, exist_ok=True)
     count, offset = 0, 0
-    with httpx.Client(base_url=prior_url.rstrip("/"), timeout=timeout_s) as client:
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    with httpx.Client(base_url=prior_url.rstrip("/"), timeout=timeout_s, headers=headers) as client:
         for _ in range(MAX_PAGES):
             try:
                 resp = client.get(

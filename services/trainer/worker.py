@@ -47,7 +47,9 @@ class TrainHandler:
             return Path(payload["references"])
         s = self.jobs.settings
         cache = self.jobs.store.kind_dir(ArtifactKind.BATCHES)
-        return fetch_batch(s.prior_url, str(payload["batch_id"]), cache, s.http_timeout_s)
+        secret = s.api_read_token or s.api_token  # the prior reads its batches to either token
+        token = secret.get_secret_value() if secret is not None else None
+        return fetch_batch(s.prior_url, str(payload["batch_id"]), cache, s.http_timeout_s, token=token)
 
     def __call__(self, job: JobState, ctx: JobContext) -> dict[str, Any]:
         """Train (or resume) and export."""

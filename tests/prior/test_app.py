@@ -24,6 +24,7 @@ from protos.tasks import TASK_NAMES
 from services.prior.app import create_app
 from services.prior.guidance import PRESETS
 from services.prior.tasks.geometry import frame_poses_np
+from tests.api_checks import forbid_server_paths
 from tests.prior.server_env import settings_for
 
 TOKEN = "t" * 32
@@ -34,7 +35,7 @@ PUNCH = {"keypoint": "right_wrist", "frames": [30], "xyz": [0.4, -0.1, 1.0]}
 def client(tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     home = tmp_path_factory.mktemp("prior-app")
     with TestClient(create_app(settings_for(home, tiny_checkpoint, batch_window_ms=0))) as c:
-        yield c
+        yield forbid_server_paths(c, home, tiny_checkpoint.parent)
 
 
 @asynccontextmanager
@@ -53,7 +54,7 @@ def test_guidance_names_match_the_presets() -> None:
 def test_models_and_tasks(client: TestClient, tiny_checkpoint: Path) -> None:
     models = client.get("/v1/models").json()["models"]
     assert [(m["id"], m["default"], m["path"]) for m in models] == [
-        (tiny_checkpoint.name, True, str(tiny_checkpoint.resolve()))
+        (tiny_checkpoint.name, True, tiny_checkpoint.name)  # outside the home: its name, not its path
     ]
     tasks = client.get("/v1/tasks").json()["tasks"]
     assert tuple(t["name"] for t in tasks) == TASK_NAMES

@@ -30,6 +30,7 @@ from services.common.redis_server import ensure_embedded, stop_embedded
 from services.prior.app import create_app
 from services.prior.batches import work_dir
 from services.prior.worker import BatchHandler
+from tests.api_checks import forbid_server_paths
 from tests.prior.server_env import JAX_TEST_CACHE, settings_for
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -52,7 +53,7 @@ def env(tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> Iter
 @pytest.fixture
 def client(env: dict[str, Any]) -> Iterator[TestClient]:
     with TestClient(create_app(settings_for(env["home"], "tiny", claim_idle_ms=1500))) as c:
-        yield c
+        yield forbid_server_paths(c, env["home"])
 
 
 def _drain(client: TestClient, max_runs: int = 3) -> None:

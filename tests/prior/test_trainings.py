@@ -31,6 +31,7 @@ from services.prior.app import create_app
 from services.prior.train import TRAIN_PRESETS
 from services.prior.train_worker import TrainingHandler
 from services.prior.trainings import TrainingsService
+from tests.api_checks import forbid_server_paths
 from tests.prior.server_env import JAX_TEST_CACHE, settings_for, write_dataset
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -54,7 +55,7 @@ def home(demo_g1_clip: RobotTrajectory, tmp_path_factory: pytest.TempPathFactory
 def client(home: Path) -> Iterator[TestClient]:
     settings = settings_for(home, None, claim_idle_ms=1500, train_cancel_poll_s=0.05)
     with TestClient(create_app(settings)) as c:
-        yield c
+        yield forbid_server_paths(c, home)
 
 
 def _service(client: TestClient) -> TrainingsService:
@@ -135,7 +136,7 @@ def test_train_through_the_api_then_sample_and_batch_with_the_new_model(client: 
 
     # the running server serves it by id: listed, sampled, batched
     (m,) = client.get("/v1/models").json()["models"]
-    assert (m["id"], m["step"], m["default"], m["path"]) == ("m1", 30, False, str(model_dir.resolve()))
+    assert (m["id"], m["step"], m["default"], m["path"]) == ("m1", 30, False, "checkpoints/m1")
     sample = {"text": "a person lifts a box", "length_s": 2.0, "num_samples": 2, "model": "m1"}
     r = client.post("/v1/samples", json=sample | {"return": ["trajectory"]})
     assert r.status_code == 200, r.text

@@ -36,6 +36,8 @@ def server(reference_dir: Path) -> Iterator[tuple[str, list[str]]]:
         def do_GET(self) -> None:
             url = urlparse(self.path)
             seen.append(self.path)
+            if self.headers.get("Authorization"):
+                seen.append(f"auth:{self.headers['Authorization']}")
             if url.path != "/v1/batches/b1/trajectories":
                 self._send(404, {"error": {"status": 404, "code": "not_found", "message": "no batch"}})
                 return
@@ -102,3 +104,9 @@ def test_unknown_batch_and_unreachable_server(server: tuple[str, list[str]], tmp
         fetch_batch("http://127.0.0.1:9", "b1", tmp_path / "x", timeout_s=2.0)
     with pytest.raises(InvalidInput):
         fetch_batch(url, "../etc", tmp_path)
+
+
+def test_sends_the_read_token(server: tuple[str, list[str]], tmp_path: Path) -> None:
+    url, seen = server
+    fetch_batch(url, "b1", tmp_path, token="read-token-0123456789")
+    assert "auth:Bearer read-token-0123456789" in seen

@@ -31,6 +31,7 @@ from services.common.redis_server import ensure_embedded, stop_embedded
 from services.robot_gateway.policy_runner import load_policy
 from services.trainer.app import create_app
 from services.trainer.config import TrainerSettings
+from tests.api_checks import forbid_server_paths
 
 ROOT = Path(__file__).resolve().parents[2]
 CLAIM_IDLE_MS = 1500
@@ -52,7 +53,7 @@ def env(tmp_path_factory: pytest.TempPathFactory, reference_dir: Path) -> Iterat
 @pytest.fixture
 def client(env: dict[str, Any]) -> TestClient:
     settings = TrainerSettings(home=env["home"], data_roots=[env["root"]], queue_prefix=env["prefix"])
-    return TestClient(create_app(settings))
+    return forbid_server_paths(TestClient(create_app(settings)), env["home"], env["root"])
 
 
 def spawn_worker(env: dict[str, Any], log: Path) -> subprocess.Popen[bytes]:
