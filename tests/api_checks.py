@@ -10,11 +10,13 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import httpx
 
 __all__ = ["API_SEGMENTS", "forbid_server_paths", "server_paths_in"]
+
+_C = TypeVar("_C")  # an httpx client, or FastAPI's TestClient (httpx2 in this environment)
 
 API_SEGMENTS = frozenset({"v1", "healthz", "metrics", "docs", "redoc", "openapi.json", "static", ""})
 """First path segments of the services' own URLs (``/v1/jobs/x/policy``): not server files."""
@@ -43,7 +45,7 @@ def server_paths_in(body: Any, directories: list[str]) -> list[str]:
     return found
 
 
-def forbid_server_paths(client: httpx.Client, *directories: Path) -> httpx.Client:
+def forbid_server_paths(client: _C, *directories: Path) -> _C:
     """Fail on any JSON response of ``client`` that names ``directories`` or the user's home.
 
     Returns:
@@ -59,5 +61,6 @@ def forbid_server_paths(client: httpx.Client, *directories: Path) -> httpx.Clien
         request = response.request
         assert not leaks, f"{request.method} {request.url.path} answered server paths: {leaks}"
 
-    client.event_hooks = {**client.event_hooks, "response": [*client.event_hooks["response"], check]}
+    hooks: Any = client
+    hooks.event_hooks = {**hooks.event_hooks, "response": [*hooks.event_hooks["response"], check]}
     return client

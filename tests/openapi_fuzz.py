@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -141,5 +142,8 @@ def run_schemathesis(
     output = done.stdout + done.stderr
     shown = " ".join(c if " " not in c else repr(c) for c in command)
     assert done.returncode == 0, f"{shown}\n{textwrap.indent(config.read_text(), '  ')}\n{output[-12000:]}"
-    assert "No issues found" in output or "passed" in output, output[-4000:]
+    selected = re.search(r"Selected: (\d+)/(\d+)", output)
+    tested = re.search(r"Tested: (\d+)", output)
+    assert selected and tested, output[-4000:]
+    assert int(tested.group(1)) == int(selected.group(2)) > 2, f"not every operation ran:\n{output[-4000:]}"
     return output

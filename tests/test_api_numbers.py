@@ -42,7 +42,7 @@ def _inputs() -> Iterator[tuple[str, Any]]:
         for router in routers:
             for route in router.routes:
                 assert isinstance(route, APIRoute)
-                label = f"{service} {','.join(sorted(route.methods))} {route.path}"
+                label = f"{service} {','.join(sorted(route.methods or ()))} {route.path}"
                 if route.body_field is not None:
                     yield f"{label} body", route.body_field.field_info.annotation
                 for param in route.dependant.query_params:

@@ -228,7 +228,7 @@ class RedactPathsMiddleware:
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         """Handle one ASGI connection."""
-        if scope["type"] != "http" or not self.pairs:
+        if scope["type"] != "http" or not self.pairs or scope["method"] == "HEAD":  # HEAD: no body
             return await self.app(scope, receive, send)
         start: Message | None = None
         parts: list[bytes] = []

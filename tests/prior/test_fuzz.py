@@ -26,7 +26,7 @@ def test_schemathesis_finds_nothing(tmp_path: Path, tiny_checkpoint: Path) -> No
         home,
         tiny_checkpoint,
         batch_window_ms=0,
-        max_samples_per_request=2,
+        max_samples_per_request=1,  # one sample per accepted request: bounded cost
         api_token=TOKEN,
         api_read_token=READ_TOKEN,
     )
