@@ -7,13 +7,15 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from protos.jobs import JobStatus
-from protos.tasks import TaskName
+from protos.tasks import TASK_NAMES
 
 __all__ = ["CurvePoint", "TrainCurve", "TrainJobRequest", "TrainJobStatus"]
 
 _ID = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
 MAX_LEAD_S = 30.0
 """Longest lead before t_g, s: three times the longest prior clip (10 s)."""
+TrainerTaskName = Literal[(*TASK_NAMES, "none")]  # type: ignore[valid-type]
+"""A trainer task: one of ``protos.tasks.TASK_NAMES`` or ``none`` (an enum in the schema)."""
 LeadS = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=MAX_LEAD_S)]
 
 
@@ -22,7 +24,7 @@ class TrainJobRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    task: TaskName | Literal["none"]
+    task: TrainerTaskName
     """Trainer task: one of ``protos.tasks.TASK_NAMES`` or ``none`` (tracking only)."""
     batch_id: str | None = Field(default=None, pattern=_ID)
     """A reference batch of the prior server (``GET {prior_url}/v1/batches/{id}/trajectories``)."""

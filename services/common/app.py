@@ -176,7 +176,8 @@ def _allowed_methods(request: Request, given: str) -> str:
     Starlette names the methods of the first route whose path matched; the methods of every
     OpenAPI path template matching the request are added (HEAD wherever GET is).
     """
-    templates: list[tuple[re.Pattern[str], set[str]]] | None = getattr(request.app.state, "allow_templates", None)
+    templates: list[tuple[re.Pattern[str], set[str]]] | None
+    templates = getattr(request.app.state, "allow_templates", None)
     if templates is None:
         paths = request.app.openapi().get("paths", {})
         templates = [(compile_path(p)[0], {m.upper() for m in ops}) for p, ops in paths.items()]
