@@ -55,13 +55,17 @@ function setStatus(text, isError = false) {
 }
 
 async function getJSON(url) {
-  const r = await fetch(url);
+  // a server with DREAMCTL_API_READ_TOKEN wants a token on reads of its artifacts (/v1/models)
+  const r = await fetch(url, $("token").value ? { headers: { Authorization: `Bearer ${$("token").value}` } } : {});
+  if (r.status === 401) throw new Error(`${url}: this server wants its API token (enter it above)`);
   if (!r.ok) throw new Error(`${url}: HTTP ${r.status}`);
   return r.json();
 }
 
 async function loadLists() {
   const [models, tasks] = await Promise.all([getJSON("/v1/models"), getJSON("/v1/tasks")]);
+  $("model").length = 0;
+  $("task").length = 1; // keep "(free prompt)"
   for (const m of models.models) $("model").add(new Option(m.id + (m.default ? " (default)" : ""), m.id, m.default, m.default));
   state.tasks = Object.fromEntries(tasks.tasks.map((t) => [t.name, t]));
   for (const t of tasks.tasks) $("task").add(new Option(t.name, t.name));
@@ -326,12 +330,16 @@ loadRobot()
     $("show-keypoints").checked = true;
     applyVisibility();
   });
-loadLists()
-  .then(() => {
-    document.body.dataset.state = "ready";
-    setStatus("ready");
-  })
-  .catch((err) => {
-    document.body.dataset.state = "error";
-    setStatus(String(err.message || err), true);
-  });
+function refreshLists() {
+  return loadLists()
+    .then(() => {
+      document.body.dataset.state = "ready";
+      setStatus("ready");
+    })
+    .catch((err) => {
+      document.body.dataset.state = "error";
+      setStatus(String(err.message || err), true);
+    });
+}
+$("token").onchange = refreshLists; // a token typed after a 401 loads the lists again
+refreshLists();
