@@ -486,7 +486,8 @@ class PolicyLoadRequest(BaseModel):
     path: str | None = None
     """A metadata file (or a policy artifact directory) under the data roots."""
     upload: PolicyUpload | None = None
-    """The policy itself; stored as a new artifact ``upload-<sha256 prefix>``."""
+    """The policy itself; checked against the robot, then stored as the artifact ``upload-<hash>``
+    (SHA-256 prefix of the file and its metadata); a refused upload leaves nothing."""
 
     @model_validator(mode="after")
     def _exactly_one(self) -> PolicyLoadRequest:
