@@ -46,6 +46,9 @@ def server(reference_dir: Path) -> Iterator[tuple[str, list[str]]]:
             if url.path == "/v1/batches/bad/trajectories":
                 self._raw(200, b"not an npz", NPZ_MEDIA_TYPE)
                 return
+
+            if self.headers.get("Authorization"):
+                seen.append(f"auth:{self.headers['Authorization']}")
             if url.path != "/v1/batches/b1/trajectories":
                 self._send(404, {"error": {"status": 404, "code": "not_found", "message": "no batch"}})
                 return
@@ -110,3 +113,9 @@ def test_unknown_batch_and_unreachable_server(server: tuple[str, list[str]], tmp
     with pytest.raises(InvalidInput, match="malformed npz page") as err:
         fetch_batch(url, "bad", tmp_path)
     assert err.value.field == "batch_id.pages.0"
+
+
+def test_sends_the_read_token(server: tuple[str, list[str]], tmp_path: Path) -> None:
+    url, seen = server
+    fetch_batch(url, "b1", tmp_path, token="read-token-0123456789")
+    assert "auth:Bearer read-token-0123456789" in seen
