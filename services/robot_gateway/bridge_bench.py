@@ -33,7 +33,8 @@ from typing import Any
 
 from protos.embodiment import g1
 from protos.errors import InvalidInput
-from protos.policy import build_rsl_rl_actor, default_metadata, export_rsl_rl_actor
+from protos.policy import default_metadata
+from services.common.policy_export import build_rsl_rl_actor, export_rsl_rl_actor
 from services.robot_gateway.bench import _wait_start, free_port
 from services.robot_gateway.config import GatewaySettings
 from services.robot_gateway.dds_io import MAX_DOMAIN_ID
