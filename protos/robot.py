@@ -7,7 +7,9 @@ reliable, block), ``.../status`` (JSON :class:`GatewayStatus`, gateway → anyon
 ``.../task`` (JSON :class:`protos.task_command.TaskCommand`, gateway → robot side, reliable: the
 accepted task command of an autonomous policy, for whoever places the task's object) and
 ``.../start`` (JSON :class:`protos.task_command.TaskCommand`, operator → gateway, reliable: the
-Zenoh twin of ``POST /v1/control/start``; a refused one is reported in the status).
+Zenoh twin of ``POST /v1/control/start``; a refused one is reported in the status) and
+``.../reset`` (ResetMsg, operator → gateway → robot, reliable: the only message that clears an
+e-stop latch; a command never does).
 
 Every binary message is little-endian, packed, fixed size, and starts with the same 24-byte
 header; fields follow Unitree's ``LowState_`` / ``LowCmd_`` (per motor ``q, dq, tau_est`` and
@@ -30,6 +32,7 @@ StateMsg     452    q, dq, tau_est (29 f32 each), imu_quat (4 f32, w x y z), gyr
 CommandMsg   624    state_seq u64 (the state the command was computed from, 0 = none), q, dq,
                     tau, kp, kd (29 f32 each), hand_cmd (2 f32), crc u32
 EStopMsg     44     source (16 bytes ASCII, NUL-padded), crc u32
+ResetMsg     44     source (16 bytes ASCII, NUL-padded), crc u32 (the e-stop layout, magic ``DCRS``)
 ============ ====== ===============================================================================
 
 Decoders check size, magic, version, CRC and that every float is finite, and raise
@@ -65,6 +68,7 @@ __all__ = [
     "HEADER_SIZE",
     "KEY_PREFIX",
     "PROTOCOL_VERSION",
+    "RESET_MAGIC",
     "STATE_DTYPE",
     "STATE_FLAG_DAMPING",
     "STATE_FLAG_OBJECT_VALID",
@@ -76,15 +80,18 @@ __all__ = [
     "GatewayStatus",
     "MessageDecoder",
     "MessageError",
+    "ResetMsg",
     "RobotKeys",
     "SafetyEventInfo",
     "StateMsg",
     "check_robot_id",
     "decode_command",
     "decode_estop",
+    "decode_reset",
     "decode_state",
     "encode_command",
     "encode_estop",
+    "encode_reset",
     "encode_state",
 ]
 
@@ -96,6 +103,8 @@ PROTOCOL_VERSION = 1
 """Version in the header of every binary message; decoders reject any other."""
 STATE_MAGIC, COMMAND_MAGIC, ESTOP_MAGIC = b"DCST", b"DCCM", b"DCES"
 """Magic bytes that open a state, command and e-stop message."""
+RESET_MAGIC = b"DCRS"
+"""Magic bytes that open a reset message (same layout as the e-stop)."""
 
 STATE_FLAG_OBJECT_VALID = 1
 """State flag: ``object_pose`` holds a measured pose (else it is zeros with an identity quaternion)."""
@@ -204,6 +213,15 @@ class RobotKeys:
         """
         return f"{KEY_PREFIX}/{self.robot_id}/start"
 
+    @property
+    def reset(self) -> str:
+        """``dreamctl/robot/{id}/reset``: a :class:`ResetMsg` that clears an e-stop latch.
+
+        Put by an operator (to the gateway) or the gateway (to the robot side); the ACLs of
+        ``services.robot_gateway.zenoh_io`` refuse it from any other identity.
+        """
+        return f"{KEY_PREFIX}/{self.robot_id}/reset"
+
 
 def _zeros() -> np.ndarray:
     return np.zeros(NUM_JOINTS)
@@ -273,6 +291,18 @@ class EStopMsg:
     """Sender wall-clock time, ns since the epoch."""
     source: str = ""
     """Who pressed it (up to 16 ASCII characters), for the safety log."""
+
+
+@dataclass
+class ResetMsg:
+    """An operator's reset: clears the e-stop latch (gateway and robot). Nothing else does."""
+
+    seq: int = 0
+    """Sender sequence number."""
+    stamp_ns: int = 0
+    """Sender wall-clock time, ns since the epoch."""
+    source: str = ""
+    """Who reset (up to 16 ASCII characters), for the safety log."""
 
 
 class MessageError(InvalidInput):
@@ -386,6 +416,23 @@ def decode_estop(payload: bytes | bytearray | memoryview) -> EStopMsg:
     return EStopMsg(seq=int(rec["seq"]), stamp_ns=int(rec["stamp_ns"]), source=source)
 
 
+def encode_reset(msg: ResetMsg) -> bytes:
+    """Serialise a reset to its 44-byte wire form (``source`` truncated to 16 bytes)."""
+    source = msg.source.encode("ascii", "replace")[:16]
+    return _pack(ESTOP_DTYPE, RESET_MAGIC, msg.seq, msg.stamp_ns, 0, source=source)
+
+
+def decode_reset(payload: bytes | bytearray | memoryview) -> ResetMsg:
+    """Parse and check a reset payload.
+
+    Raises:
+        MessageError: Wrong size, magic, version or CRC.
+    """
+    rec = _unpack("reset", ESTOP_DTYPE, RESET_MAGIC, payload)
+    source = bytes(rec["source"]).rstrip(b"\0").decode("ascii", "replace")
+    return ResetMsg(seq=int(rec["seq"]), stamp_ns=int(rec["stamp_ns"]), source=source)
+
+
 _M = TypeVar("_M")
 
 
@@ -485,6 +532,10 @@ class GatewayStatus(BaseModel):
     """Valid states received."""
     states_missed: int = 0
     """States lost in transit, from gaps in ``seq``."""
+    state_outliers: int = 0
+    """States dropped as lone ``seq`` outliers (a jump not confirmed by the next state)."""
+    estop_latched: bool = False
+    """An e-stop latched the gateway in damping: start is refused until an operator reset."""
     decode_errors: dict[str, int] = Field(default_factory=dict)
     """Rejected payloads by ``<kind>.<code>`` (``state.magic``, ``estop.size``, ...)."""
     safety_events: list[SafetyEventInfo] = Field(default_factory=list)

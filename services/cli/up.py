@@ -22,7 +22,12 @@ starts with no default model: ``POST /v1/trainings`` trains one (on the train wo
 finished checkpoint in ``<home>/checkpoints`` is served by id without a restart.
 
 All share ``DREAMCTL_HOME``, hence one embedded Redis (started here first) and one artifact store;
-the gateway and the simulated robot meet over Zenoh on loopback (multicast scouting off).
+the gateway and the simulated robot meet over Zenoh on loopback (multicast scouting off) on port
+Z = ``--zenoh-port``, else ``--base-port`` + :data:`ZENOH_OFFSET`, else :data:`ZENOH_PORT`, with
+user/password authentication and the ACLs on: ``up`` creates the credentials under
+``<home>/zenoh`` before it starts anything (``services.common.zenoh_auth``), the gateway
+listens as ``gateway``, the sim robot connects as ``robot``, and ``dreamctl gateway estop|reset
+--connect tcp/127.0.0.1:Z`` act as ``operator``. ``--insecure`` turns all of that off (logged).
 A service whose command this build does not have is listed as skipped, with the reason.
 
 Without ``REDIS_URL`` the embedded Redis is one of the supervised children (``redis``, started and
@@ -48,13 +53,23 @@ from protos.errors import InvalidInput
 if TYPE_CHECKING:
     from services.cli.supervisor import Supervisor
 
-__all__ = ["PORTS", "plan", "ports_from", "register"]
+__all__ = ["PORTS", "ZENOH_OFFSET", "ZENOH_PORT", "plan", "ports_from", "register", "zenoh_port"]
 
 PORTS = {"retarget-api": 8101, "prior-api": 8102, "trainer-api": 8104, "gateway": 8040}
 """Default HTTP ports (``--base-port`` shifts them all)."""
 
 ZENOH_PORT = 7448
 """Default loopback Zenoh port between gateway and sim robot."""
+ZENOH_OFFSET = 10
+"""With ``--base-port B`` and no ``--zenoh-port``: Zenoh on B + 10 (the HTTP ports are B..B+3), so
+two stacks with different base ports never share a Zenoh port."""
+
+
+def zenoh_port(args: argparse.Namespace) -> int:
+    """The Zenoh port of ``up``: ``--zenoh-port``, else base + :data:`ZENOH_OFFSET`, else 7448."""
+    if args.zenoh_port is not None:
+        return int(args.zenoh_port)
+    return ZENOH_PORT if args.base_port is None else int(args.base_port) + ZENOH_OFFSET
 
 
 def ports_from(base: int) -> dict[str, int]:
@@ -77,7 +92,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--prior-checkpoint", help="default prior model (default <home>/checkpoints/demo-prior if it exists)"
     )
-    p.add_argument("--zenoh-port", type=int, default=ZENOH_PORT, help="loopback Zenoh port (default 7448)")
+    p.add_argument("--zenoh-port", type=int, help="loopback Zenoh port (default --base-port + 10, or 7448)")
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="robot link without zenoh authentication or ACL: anyone on loopback can command the robot",
+    )
     p.add_argument("--no-sim", action="store_true", help="do not start the MuJoCo sim robot")
     p.add_argument("--sim-task", default="none", help="scene of the sim robot (default none)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and exit")
@@ -91,7 +111,7 @@ def _counts(args: argparse.Namespace) -> None:
             raise InvalidInput(f"--{name.replace('_', '-')}", f"must be in 0..32, got {v}")
     if args.base_port is not None and not 1024 <= args.base_port <= 65000:
         raise InvalidInput("--base-port", f"must be in 1024..65000, got {args.base_port}")
-    if not 1024 <= args.zenoh_port <= 65535:
+    if args.zenoh_port is not None and not 1024 <= args.zenoh_port <= 65535:
         raise InvalidInput("--zenoh-port", f"must be in 1024..65535, got {args.zenoh_port}")
 
 
@@ -148,17 +168,19 @@ def plan(args: argparse.Namespace, home: Path) -> tuple[list, list[tuple[str, st
     prior_url = {"DREAMCTL_TRAINER_PRIOR_URL": f"http://{url_host}:{ports['prior-api']}"}
     specs[n_trainer:] = [replace(s, env={**s.env, **prior_url}) for s in specs[n_trainer:]]
 
-    zenoh = f"tcp/127.0.0.1:{args.zenoh_port}"
+    zenoh = f"tcp/127.0.0.1:{zenoh_port(args)}"
     gw_port = ports["gateway"]
+    insecure = ("--insecure",) if args.insecure else ()
     specs.append(
         ServiceSpec(
             "gateway",
-            ("gateway", "run", "--listen", zenoh, "--host", host, "--port", str(gw_port)),
+            ("gateway", "run", "--listen", zenoh, "--host", host, "--port", str(gw_port), *insecure),
             url=f"http://{url_host}:{gw_port}",
         )
     )
     if not args.no_sim:
-        specs.append(ServiceSpec("sim-robot", ("sim-robot", "--connect", zenoh, "--task", args.sim_task)))
+        sim = ("sim-robot", "--connect", zenoh, "--task", args.sim_task, *insecure)
+        specs.append(ServiceSpec("sim-robot", sim))
     return specs, skipped
 
 
@@ -174,6 +196,13 @@ def _up(args: argparse.Namespace) -> int:
     specs, skipped = plan(args, home)
     for name, reason in skipped:
         print(f"skipped   {name}: {reason}", flush=True)
+    if args.insecure:
+        print("WARNING   zenoh: --insecure: no authentication, no ACL on the robot link", flush=True)
+    elif not args.dry_run:  # before any process starts: they all read the same files
+        from services.common.zenoh_auth import ensure_credentials, zenoh_credentials_dir
+
+        credentials = ensure_credentials(zenoh_credentials_dir(home))
+        print(f"zenoh     auth + ACL on, credentials in {credentials.root}", flush=True)
     if args.dry_run:
         for s in specs:
             print(f"{s.name:18s} dreamctl {' '.join(s.argv)}" + (f"   {s.url}" if s.url else ""))

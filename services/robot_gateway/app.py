@@ -105,6 +105,13 @@ def estop(gateway: GatewayDep, request: Request) -> ControlResponse:
     return ControlResponse(mode=gateway.estop(f"http:{client}"))
 
 
+@control.post("/reset")
+def reset(gateway: GatewayDep, request: Request) -> ControlResponse:
+    """Clear the e-stop latch (here and on the robot side); the mode stays damping until a start."""
+    client = request.client.host if request.client else "unknown"
+    return ControlResponse(mode=gateway.reset(f"http:{client}"))
+
+
 @status.get("/status")
 def get_status(gateway: GatewayDep) -> GatewayStatus:
     """Mode, loop rate, jitter, overruns, state age, decode errors and safety events."""

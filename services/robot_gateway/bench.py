@@ -32,11 +32,12 @@ from protos.embodiment import g1
 from protos.errors import InvalidInput
 from protos.policy import default_metadata
 from services.common.policy_export import build_rsl_rl_actor, export_rsl_rl_actor
+from services.common.zenoh_auth import ensure_credentials, zenoh_credentials_dir
 from services.robot_gateway.config import GatewaySettings
 from services.robot_gateway.gateway import GatewayConflict
 from services.robot_gateway.scheduler import DeadlineScheduler, percentile_ms
 from services.robot_gateway.service import open_gateway
-from services.robot_gateway.zenoh_io import COMMAND_QOS, open_session, subscribe_bytes, zenoh_config
+from services.robot_gateway.zenoh_io import COMMAND_QOS, link_config, open_session, subscribe_bytes
 
 __all__ = ["free_port", "run_benchmark", "run_echo"]
 
@@ -53,9 +54,14 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def run_echo(listen: str, prefix: str, duration_s: float) -> None:
-    """Echo every sample on ``{prefix}/ping`` to ``{prefix}/pong`` (the reference's far end)."""
-    session = open_session(zenoh_config(listen=[listen]))
+def run_echo(listen: str, prefix: str, duration_s: float, credentials: str | None = None) -> None:
+    """Echo every sample on ``{prefix}/ping`` to ``{prefix}/pong`` (the reference's far end).
+
+    ``credentials``: the robot link's credentials directory (the echo listens like any peer of
+    the authenticated link, so the gateway's session can reach it); None: unauthenticated.
+    """
+    creds = ensure_credentials(Path(credentials)) if credentials else None
+    session = open_session(link_config("operator", creds, listen=[listen]))
     publisher = session.declare_publisher(f"{prefix}/pong", **COMMAND_QOS)
     sub = subscribe_bytes(session, f"{prefix}/ping", publisher.put)
     time.sleep(duration_s)
@@ -138,14 +144,16 @@ def run_benchmark(
                 *("--physics-hz", str(physics_hz), "--state-hz", str(physics_hz)),
                 *("--duration", str(total), "--stats-out", str(stats_path)),
                 *(("--realtime-priority", str(realtime_priority)) if realtime_priority else ()),
-            ]
+            ],
+            env=os.environ | {"DREAMCTL_HOME": tmp},  # the same credentials as the gateway's
         )
         echo_code = (
             "import sys; from services.robot_gateway.bench import run_echo; "
-            "run_echo(sys.argv[1], sys.argv[2], float(sys.argv[3]))"
+            "run_echo(sys.argv[1], sys.argv[2], float(sys.argv[3]), sys.argv[4])"
         )
+        creds = str(zenoh_credentials_dir(Path(tmp)))
         echo = subprocess.Popen(
-            [sys.executable, "-c", echo_code, f"tcp/127.0.0.1:{echo_port}", prefix, str(total + 5)]
+            [sys.executable, "-c", echo_code, f"tcp/127.0.0.1:{echo_port}", prefix, str(total + 5), creds]
         )
         settings = GatewaySettings(
             robot_id=robot_id,

@@ -1,4 +1,9 @@
-"""``dreamctl gateway run|replay|estop``, ``dreamctl sim-robot`` and ``dreamctl serve gateway``."""
+"""``dreamctl gateway run|replay|estop|reset``, ``dreamctl sim-robot`` and ``dreamctl serve gateway``.
+
+Every Zenoh session is authenticated and ACL'd by default (credentials under
+``<DREAMCTL_HOME>/zenoh``, made on first start: ``services.common.zenoh_auth``); ``--insecure``
+is the only way to run without, and says so at WARNING at every start.
+"""
 
 from __future__ import annotations
 
@@ -26,28 +31,46 @@ def _zenoh_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot-id", help="robot id (keys dreamctl/robot/ID/*); default g1")
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help="zenoh endpoint")
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="zenoh endpoint")
-    p.add_argument("--zenoh-config", type=Path, help="zenoh JSON5 config file to start from")
+    p.add_argument("--zenoh-config", type=Path, help="zenoh JSON5 config file to start from (TLS, ...)")
+    p.add_argument(
+        "--zenoh-credentials",
+        type=Path,
+        metavar="DIR",
+        help="zenoh credentials directory (default <DREAMCTL_HOME>/zenoh, created on first start)",
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="no zenoh authentication or ACL: anyone on the network can command the robot (logged)",
+    )
 
 
 def _robot_side_args(p: argparse.ArgumentParser) -> None:
     """Zenoh options of whatever is the robot toward the gateway (sim robot, robot bridge)."""
     _zenoh_args(p)
-    p.add_argument("--acl", action="store_true", help="enforce the robot ACL: only 'gateway' commands")
-    p.add_argument("--gateway-user", action="append", help="user allowed to command (with --acl)")
-    p.add_argument("--dictionary", type=Path, help="user:password file for connecting peers")
 
 
 def _robot_session(args: argparse.Namespace) -> Any:
-    """The Zenoh session of the robot side (``_robot_side_args``), shared by sim robot and bridge."""
-    from services.robot_gateway.zenoh_io import open_session, robot_acl, zenoh_config
+    """The Zenoh session of the robot side, shared by sim robot and bridge.
 
-    acl = robot_acl(tuple(args.gateway_user or ("gateway",))) if args.acl else None
-    zconf = zenoh_config(
+    Identity ``robot`` with the credentials of ``--zenoh-credentials`` (default
+    ``<DREAMCTL_HOME>/zenoh``, created on first start), enforcing ``zenoh_io.robot_acl`` on its
+    listener; ``--insecure``: neither (logged at WARNING).
+    """
+    from services.common.settings import load_settings
+    from services.common.zenoh_auth import ensure_credentials, zenoh_credentials_dir
+    from services.robot_gateway.zenoh_io import link_config, open_session
+
+    credentials = None
+    if not args.insecure:
+        root = args.zenoh_credentials or zenoh_credentials_dir(load_settings().home)
+        credentials = ensure_credentials(root)
+    zconf = link_config(
+        "robot",
+        credentials,
         listen=args.listen or (),
         connect=args.connect or (),
         base_file=args.zenoh_config,
-        dictionary_file=args.dictionary,
-        acl=acl,
     )
     return open_session(zconf)
 
@@ -79,9 +102,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     rep.add_argument("--wait-state-s", type=float, default=10.0, help="how long to wait for robot state")
     rep.set_defaults(func=_replay)
 
-    est = gsub.add_parser("estop", help="send an e-stop on dreamctl/robot/ID/estop (reliable)")
+    est = gsub.add_parser("estop", help="send an e-stop on dreamctl/robot/ID/estop as the operator")
     _zenoh_args(est)
     est.set_defaults(func=_estop)
+
+    rst = gsub.add_parser(
+        "reset", help="clear the e-stop latch (gateway and robot) as the operator: dreamctl/robot/ID/reset"
+    )
+    _zenoh_args(rst)
+    rst.set_defaults(func=_reset)
 
     sim = sub.add_parser("sim-robot", help="MuJoCo G1 speaking the robot protocol over Zenoh (or DDS)")
     sim.add_argument("--task", default="none", help="task scene (none, punch, ...)")
@@ -139,6 +168,8 @@ def _settings(args: argparse.Namespace, **extra: Any) -> Any:
         "zenoh_connect": args.connect,
         "zenoh_listen": args.listen,
         "zenoh_config": args.zenoh_config,
+        "zenoh_credentials": args.zenoh_credentials,
+        "zenoh_insecure": True if args.insecure else None,
         **extra,
     }
     return GatewaySettings(**{k: v for k, v in overrides.items() if v is not None})
@@ -248,20 +279,31 @@ def _replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def _estop(args: argparse.Namespace) -> int:
+def _operator_put(args: argparse.Namespace, what: str) -> int:
     from protos.robot import RobotKeys
     from services.robot_gateway.service import session_from_settings
-    from services.robot_gateway.zenoh_io import publish_estop
+    from services.robot_gateway.zenoh_io import publish_estop, publish_reset
 
     settings = _settings(args)
-    session = session_from_settings(settings)
+    session = session_from_settings(settings, identity="operator")
     try:
         time.sleep(0.5)  # let the peers' subscriptions arrive before the (reliable) put
-        publish_estop(session, RobotKeys(settings.robot_id), "cli")
+        if not list(session.info.peers_zid()):
+            raise InvalidInput("--connect", "no peer reached: wrong endpoint or credentials")
+        publish = publish_estop if what == "e-stop" else publish_reset
+        publish(session, RobotKeys(settings.robot_id), "cli")
     finally:
         session.close()
-    print(f"e-stop sent to {settings.robot_id}")
+    print(f"{what} sent to {settings.robot_id}")
     return 0
+
+
+def _estop(args: argparse.Namespace) -> int:
+    return _operator_put(args, "e-stop")
+
+
+def _reset(args: argparse.Namespace) -> int:
+    return _operator_put(args, "reset")
 
 
 def _sim_robot(args: argparse.Namespace) -> int:

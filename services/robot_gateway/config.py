@@ -11,6 +11,7 @@ from pydantic_settings import NoDecode, SettingsConfigDict
 from protos.policy import CONTROL_HZ
 from protos.robot import check_robot_id
 from services.common.settings import CommonSettings
+from services.common.zenoh_auth import zenoh_credentials_dir
 
 __all__ = ["GatewaySettings"]
 
@@ -35,9 +36,16 @@ class GatewaySettings(CommonSettings):
     zenoh_listen: Annotated[list[str], NoDecode] = Field(default_factory=list)
     """Zenoh endpoints to listen on (peer mode)."""
     zenoh_config: Path | None = None
-    """A Zenoh JSON5 config file (TLS, ACL, ...) used as the base; endpoints above override it."""
+    """A Zenoh JSON5 config file (TLS, ...) used as the base; endpoints, auth and ACL override it."""
+    zenoh_insecure: bool = False
+    """Run the robot link without authentication or ACL (logged at WARNING at every start).
+    Off: the gateway presents the ``gateway`` identity, checks peers against the dictionary and
+    enforces ``zenoh_io.gateway_acl`` (docs/operations.md "Zenoh security")."""
+    zenoh_credentials: Path | None = None
+    """Credentials directory (``services.common.zenoh_auth``); None: ``<home>/zenoh``, created
+    with fresh random passwords on first start."""
     zenoh_user: str | None = None
-    """User name for Zenoh user/password authentication (the ACL grants ``cmd`` to it)."""
+    """Present this user instead of ``gateway`` (a router with its own dictionary, as in compose)."""
     zenoh_password: SecretStr | None = None
     """Password for ``zenoh_user``."""
     zenoh_multicast: bool = False
@@ -100,6 +108,11 @@ class GatewaySettings(CommonSettings):
         if (self.zenoh_user is None) != (self.zenoh_password is None):
             raise ValueError("zenoh_user and zenoh_password must be set together")
         return self
+
+    @property
+    def zenoh_credentials_dir(self) -> Path:
+        """The credentials directory in use (``zenoh_credentials`` or ``<home>/zenoh``)."""
+        return self.zenoh_credentials or zenoh_credentials_dir(self.home)
 
     @property
     def period_s(self) -> float:

@@ -9,7 +9,12 @@ Modes (``protos.robot.GatewayMode``)::
 
 ``idle`` sends nothing; ``damping`` sends the damping command (kp = 0, kd = ``damping_kd``)
 every period. Leaving ``damping`` needs fresh state *and* a new start request. E-stop (Zenoh
-or HTTP) publishes the damping command at once, from the caller's thread. The watchdog also
+or HTTP) publishes the damping command at once, from the caller's thread, passes the e-stop on
+to the robot side (``estop`` key, source ``gw:<origin>``; one received with a ``gw:`` source is
+not passed on again) and latches: every start is refused until an operator reset
+(``POST /v1/control/reset`` or a :class:`~protos.robot.ResetMsg` on the ``reset`` key, which the
+gateway ACL accepts only from ``operator``), which the gateway passes on to the robot side's
+latch. No command, damping or not, clears a latch. The watchdog also
 wakes the loop between periods at the instant the state goes stale, so damping follows a
 dead stream within the watchdog threshold, not a period later.
 
@@ -39,14 +44,19 @@ from protos.errors import InvalidInput
 from protos.policy import PolicyInfo
 from protos.robot import (
     CommandMsg,
+    EStopMsg,
     GatewayMode,
     GatewayStatus,
     MessageDecoder,
+    ResetMsg,
     RobotKeys,
     StateMsg,
     decode_estop,
+    decode_reset,
     decode_state,
     encode_command,
+    encode_estop,
+    encode_reset,
 )
 from protos.task_command import TaskCommand, TaskCommandSpec, validate_command
 from services.robot_gateway import safety
@@ -55,14 +65,16 @@ from services.robot_gateway.policy_runner import load_policy
 from services.robot_gateway.recording import KIND_COMMAND, KIND_ESTOP, KIND_STATE, Recorder
 from services.robot_gateway.scheduler import DeadlineScheduler, PhaseLock, percentile_ms
 from services.robot_gateway.sources import CommandSource, PolicySource, SourceOutput
-from services.robot_gateway.zenoh_io import COMMAND_QOS, TASK_QOS, subscribe_bytes
+from services.robot_gateway.zenoh_io import COMMAND_QOS, ESTOP_QOS, TASK_QOS, subscribe_bytes
 
-__all__ = ["ACTIVE_MODES", "Gateway", "GatewayConflict"]
+__all__ = ["ACTIVE_MODES", "FORWARDED_PREFIX", "Gateway", "GatewayConflict"]
 
 logger = logging.getLogger(__name__)
 
 ACTIVE_MODES: frozenset[GatewayMode] = frozenset({"ramp_in", "running", "ramp_out"})
 """Modes in which the gateway sends non-damping commands."""
+FORWARDED_PREFIX = "gw:"
+"""Source prefix of an e-stop the gateway passed on (never passed on again: no e-stop ping-pong)."""
 
 
 class GatewayConflict(Exception):
@@ -111,6 +123,9 @@ class Gateway:
         self.events = safety.SafetyLog()
         self.state_decoder = MessageDecoder("state", decode_state)
         self.estop_decoder = MessageDecoder("estop", decode_estop)
+        self.reset_decoder = MessageDecoder("reset", decode_reset)
+        self.estop_latched = False
+        """Set by every e-stop; start is refused until :meth:`reset`."""
         self.soft_lower, self.soft_upper = safety.soft_limits(
             self.robot.pos_lower, self.robot.pos_upper, settings.soft_limit_factor
         )
@@ -130,10 +145,15 @@ class Gateway:
         self._cmd_pub = session.declare_publisher(self.keys.cmd, **COMMAND_QOS)
         self._status_pub = session.declare_publisher(self.keys.status)
         self._task_pub = session.declare_publisher(self.keys.task, **TASK_QOS)
+        remote = zenoh.Locality.REMOTE  # to the robot side, never back into our own subscribers
+        self._estop_pub = session.declare_publisher(self.keys.estop, allowed_destination=remote, **ESTOP_QOS)
+        self._reset_pub = session.declare_publisher(self.keys.reset, allowed_destination=remote, **ESTOP_QOS)
+        self._signal_seq = 0
         self._subs = [
             subscribe_bytes(session, self.keys.state, self._on_state),
             subscribe_bytes(session, self.keys.estop, self._on_estop),
             subscribe_bytes(session, self.keys.start, self._on_start),
+            subscribe_bytes(session, self.keys.reset, self._on_reset),
         ]
 
     # ------------------------------------------------------------------ inputs (Zenoh threads)
@@ -145,14 +165,21 @@ class Gateway:
         msg = self.state_decoder.decode(payload)
         if msg is None:
             return
-        self.watchdog.on_state(msg.seq, rx)
+        if not self.watchdog.on_state(msg.seq, rx):  # a lone seq outlier: counted, never used
+            return
         self._latest = (msg, rx)
 
     def _on_estop(self, payload: bytes) -> None:
         if self.recorder is not None:
             self.recorder.write(KIND_ESTOP, payload)
         msg = self.estop_decoder.decode(payload)  # counted when malformed, but still a stop (fail-safe)
-        self.estop(f"zenoh:{msg.source}" if msg is not None else "zenoh:malformed")
+        source = msg.source if msg is not None else "malformed"
+        self.estop(f"zenoh:{source}", forward=not source.startswith(FORWARDED_PREFIX))
+
+    def _on_reset(self, payload: bytes) -> None:
+        msg = self.reset_decoder.decode(payload)  # malformed: counted, and nothing is reset
+        if msg is not None:
+            self.reset(f"zenoh:{msg.source}")
 
     def _on_start(self, payload: bytes) -> None:
         """A start request on the Zenoh ``start`` key: a JSON TaskCommand, validated like HTTP's."""
@@ -223,6 +250,11 @@ class Gateway:
             InvalidInput: The command does not fit the policy (``command.target_pos`` named).
         """
         with self._lock:
+            if self.estop_latched:
+                raise GatewayConflict(
+                    "e-stop latched: an operator must reset first "
+                    "(POST /v1/control/reset, dreamctl gateway reset)"
+                )
             if self.source is None:
                 raise GatewayConflict("no policy loaded (POST /v1/policies first)")
             if self.mode in ACTIVE_MODES:
@@ -258,11 +290,37 @@ class Gateway:
                 self._damp("stop", "stopped before the first command")
             return self.mode
 
-    def estop(self, source: str) -> GatewayMode:
-        """Damping now, from any mode; the damping command is published before returning."""
+    def estop(self, source: str, forward: bool = True) -> GatewayMode:
+        """Damping now, from any mode, latched until :meth:`reset`.
+
+        The damping command is published before returning, then (``forward``) the e-stop itself
+        to the robot side, which latches its own damping mode.
+        """
         with self._lock:
+            self.estop_latched = True
             self._damp("estop", f"e-stop from {source}")
             self._publish(self._damping_command())
+            if forward:
+                self._signal_seq += 1
+                origin = source.split(":", 1)[0]
+                msg = EStopMsg(seq=self._signal_seq, source=f"{FORWARDED_PREFIX}{origin}")
+                self._estop_pub.put(encode_estop(msg))
+            return self.mode
+
+    def reset(self, source: str) -> GatewayMode:
+        """Clear the e-stop latch (an authenticated operator's reset) here and on the robot side.
+
+        The mode stays ``damping``; the next start request may leave it. Reaching this method is
+        the authorisation: HTTP needs the API token, Zenoh the ``operator`` identity (the gateway
+        ACL drops a reset put by anyone else).
+        """
+        with self._lock:
+            was = self.estop_latched
+            self.estop_latched = False
+            self._signal_seq += 1
+            self._reset_pub.put(encode_reset(ResetMsg(seq=self._signal_seq, source="gateway")))
+            detail = f"e-stop latch cleared by {source}" if was else f"reset by {source}"
+            self.events.add("reset", detail, self.mode)
             return self.mode
 
     # ------------------------------------------------------------------ the loop
@@ -299,6 +357,8 @@ class Gateway:
         self._cmd_pub.undeclare()
         self._status_pub.undeclare()
         self._task_pub.undeclare()
+        self._estop_pub.undeclare()
+        self._reset_pub.undeclare()
         if self.recorder is not None:
             self.recorder.close()
 
@@ -436,6 +496,7 @@ class Gateway:
         age = self.watchdog.age_ns(time.monotonic_ns())
         errors = {f"state.{k}": v for k, v in self.state_decoder.errors.items()}
         errors.update({f"estop.{k}": v for k, v in self.estop_decoder.errors.items()})
+        errors.update({f"reset.{k}": v for k, v in self.reset_decoder.errors.items()})
         return GatewayStatus(
             robot_id=self.keys.robot_id,
             mode=self.mode,
@@ -451,6 +512,8 @@ class Gateway:
             commands_sent=self.commands_sent,
             states_received=self.state_decoder.accepted,
             states_missed=self.watchdog.missed,
+            state_outliers=self.watchdog.outliers,
+            estop_latched=self.estop_latched,
             decode_errors=errors,
             safety_events=list(self.events.events)[-20:],
             safety_counts=dict(self.events.counts),

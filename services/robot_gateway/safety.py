@@ -158,6 +158,13 @@ class Watchdog:
 
     The subscriber calls :meth:`on_state` for every valid state; the loop calls :meth:`check`.
     A gap trips once and stays tripped until :meth:`rearm` (a new start request).
+
+    A ``seq`` that does not continue the stream (a jump past ``max_seq_gap``, a repeat, a step
+    back) is held as a candidate and dropped, counted in :attr:`outliers`: it trips the gap only
+    when the next state continues from it (the stream really jumped). A lone outlier (a forged
+    or replayed state; the stream goes on from where it was) is therefore dropped without
+    stopping the robot, and costs a real gap one extra state before damping. A dropped state
+    never refreshes the receive clock, so a flood of outliers cannot hide a dead stream.
     """
 
     def __init__(self, max_age_ns: int, max_seq_gap: int = 0) -> None:
@@ -170,22 +177,35 @@ class Watchdog:
         self.max_age_ns = max_age_ns
         self.max_seq_gap = max_seq_gap
         self.last_rx_ns: int | None = None
-        """Receive time of the newest state."""
+        """Receive time of the newest accepted state."""
         self.last_seq = 0
-        """``seq`` of the newest state."""
+        """``seq`` of the newest accepted state."""
         self.missed = 0
-        """States lost in transit so far (sum of gaps)."""
+        """States lost in transit so far (sum of accepted gaps)."""
+        self.outliers = 0
+        """States dropped because their ``seq`` did not continue the stream."""
         self._gap: str | None = None
+        self._candidate: int | None = None
 
-    def on_state(self, seq: int, rx_ns: int) -> None:
-        """Register a received state."""
+    def on_state(self, seq: int, rx_ns: int) -> bool:
+        """Register a received state; False when it was dropped as an outlier (do not use it)."""
         if self.last_rx_ns is not None:
             gap = seq - self.last_seq - 1
-            if gap != 0:
-                self.missed += max(gap, 0)
-                if gap > self.max_seq_gap or gap < 0:
-                    self._gap = self._gap or f"seq {self.last_seq} -> {seq} ({gap} missing)"
+            if gap < 0 or gap > self.max_seq_gap:
+                if self._candidate is None or seq != self._candidate + 1:
+                    self._candidate = seq
+                    self.outliers += 1
+                    return False
+                # confirmed: the stream goes on from the candidate, so it really jumped
+                jump = self._candidate - self.last_seq - 1
+                self.missed += max(jump, 0)
+                self._gap = self._gap or f"seq {self.last_seq} -> {self._candidate} ({jump} missing)"
+                self.outliers -= 1  # the candidate was the stream, not an outlier
+            else:
+                self.missed += gap
+        self._candidate = None
         self.last_seq, self.last_rx_ns = seq, rx_ns
+        return True
 
     def age_ns(self, now_ns: int) -> int | None:
         """Age of the newest state, or None before the first."""
@@ -210,7 +230,7 @@ class Watchdog:
 
     def rearm(self) -> None:
         """Clear a latched sequence gap (on a new start request)."""
-        self._gap = None
+        self._gap, self._candidate = None, None
 
 
 class SafetyLog:

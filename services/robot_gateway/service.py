@@ -19,11 +19,12 @@ from protos.errors import InvalidInput
 from protos.policy import METADATA_FILES, PolicyLoadRequest
 from services.common.artifacts import ArtifactKind, ArtifactStore
 from services.common.settings import resolve_data_path
+from services.common.zenoh_auth import Identity, ensure_credentials
 from services.robot_gateway.config import GatewaySettings
 from services.robot_gateway.gateway import Gateway
 from services.robot_gateway.recording import Recorder
 from services.robot_gateway.scheduler import set_realtime
-from services.robot_gateway.zenoh_io import open_session, zenoh_config
+from services.robot_gateway.zenoh_io import link_config, open_session
 
 __all__ = ["GatewayCollector", "open_gateway", "resolve_policy_request", "session_from_settings"]
 
@@ -32,16 +33,24 @@ logger = logging.getLogger(__name__)
 _POLICY_FILE = {"torchscript": "policy.pt", "onnx": "policy.onnx"}
 
 
-def session_from_settings(settings: GatewaySettings) -> zenoh.Session:
-    """Open the gateway's Zenoh session (endpoints, optional config file, user/password)."""
+def session_from_settings(settings: GatewaySettings, identity: Identity = "gateway") -> zenoh.Session:
+    """Open a Zenoh session of the robot link from the gateway's settings.
+
+    Authenticated as ``identity`` (the gateway; ``operator`` for the e-stop and reset CLIs) with
+    the credentials of ``settings.zenoh_credentials_dir`` and the gateway ACL, unless
+    ``settings.zenoh_insecure`` (logged at WARNING).
+    """
     password = settings.zenoh_password.get_secret_value() if settings.zenoh_password else None
-    config = zenoh_config(
+    credentials = None if settings.zenoh_insecure else ensure_credentials(settings.zenoh_credentials_dir)
+    config = link_config(
+        identity,
+        credentials,
         listen=settings.zenoh_listen,
         connect=settings.zenoh_connect,
         base_file=settings.zenoh_config,
-        user=settings.zenoh_user,
-        password=password,
         multicast=settings.zenoh_multicast,
+        user=settings.zenoh_user if identity == "gateway" else None,
+        password=password if identity == "gateway" else None,
     )
     return open_session(config)
 

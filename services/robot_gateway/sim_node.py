@@ -2,7 +2,8 @@
 
 Physics runs on an absolute-deadline scheduler at ``physics_hz``; the state is published every
 ``physics_hz / state_hz`` steps right after the step. Commands arriving on ``cmd`` replace the
-latest command; any sample on ``estop`` latches the robot's damping mode; a task command on
+latest command; any sample on ``estop`` latches the robot's damping mode until a valid
+:class:`~protos.robot.ResetMsg` arrives on ``reset`` (never cleared by a command); a task command on
 ``task`` (JSON ``TaskCommand``, sent by the gateway at each accepted start) places the scene's
 task object at its ``target_pos`` (start frame = the sim world). The node also
 measures what the robot sees: state→command latency (receive time of a command minus the send
@@ -26,7 +27,7 @@ import numpy as np
 import zenoh
 
 from protos.errors import InvalidInput
-from protos.robot import MessageDecoder, RobotKeys, decode_command, decode_estop, encode_state
+from protos.robot import MessageDecoder, RobotKeys, decode_command, decode_estop, decode_reset, encode_state
 from protos.task_command import TaskCommand
 from services.common.g1_scene import PHYSICS_HZ
 from services.robot_gateway.scheduler import DeadlineScheduler, percentile_ms
@@ -102,7 +103,10 @@ class SimRobotNode:
         )
         self.cmd_decoder = MessageDecoder("command", decode_command)
         self.estop_decoder = MessageDecoder("estop", decode_estop)
+        self.reset_decoder = MessageDecoder("reset", decode_reset)
         self.estops = 0
+        self.resets = 0
+        """Valid reset messages received (each clears the e-stop latch)."""
         self.tasks_placed = 0
         """Task commands whose target was placed."""
         self.task_errors = 0
@@ -119,6 +123,7 @@ class SimRobotNode:
             subscribe_bytes(session, self.keys.cmd, self._on_cmd),
             subscribe_bytes(session, self.keys.estop, self._on_estop),
             subscribe_bytes(session, self.keys.task, self._on_task),
+            subscribe_bytes(session, self.keys.reset, self._on_reset),
         ]
         self.video = VideoRecorder(self.sim, config.video, fps=config.video_fps) if config.video else None
 
@@ -139,7 +144,15 @@ class SimRobotNode:
         self.estop_decoder.decode(payload)  # malformed or not, a sample here is a stop
         self.estops += 1
         self.sim.estop()
-        logger.warning("e-stop received: damping until the gateway acknowledges")
+        logger.warning("e-stop received: damping until an operator reset")
+
+    def _on_reset(self, payload: bytes) -> None:
+        msg = self.reset_decoder.decode(payload)
+        if msg is None:  # malformed: counted; the latch holds
+            return
+        self.resets += 1
+        self.sim.clear_estop()
+        logger.warning("reset from %s: e-stop latch cleared", msg.source)
 
     def _on_task(self, payload: bytes) -> None:
         try:
@@ -196,6 +209,9 @@ class SimRobotNode:
             "commands_missed": self.commands_missed,
             "command_decode_errors": dict(self.cmd_decoder.errors),
             "estops": self.estops,
+            "resets": self.resets,
+            "estopped": self.sim.estopped,
+            "reset_decode_errors": dict(self.reset_decoder.errors),
             "tasks_placed": self.tasks_placed,
             "task_errors": self.task_errors,
             "latency_samples": len(lat),

@@ -10,8 +10,9 @@ drivers::
 
 The locked waist joints' motors have zero gain: their commands move nothing (``tau_est`` 0).
 
-Without a fresh command (none yet, older than ``cmd_timeout_s``, or after an e-stop until the
-gateway acknowledges with a damping command) it holds the damping mode ``tau = −damping_kd·dq``.
+Without a fresh command (none yet, older than ``cmd_timeout_s``, or after an e-stop until an
+operator's reset arrives on the ``reset`` key: :meth:`SimRobot.clear_estop`; no command clears
+it) it holds the damping mode ``tau = −damping_kd·dq``.
 The IMU is the pelvis IMU site (``imu_in_pelvis``: orientation, gyro, accelerometer sensors).
 The G1's rubber hands have no actuators; the hand state follows the hand command with a
 first-order lag. Task scenes come from :data:`SCENES`, a registry the trainer's tasks extend.
@@ -190,7 +191,7 @@ class SimRobot:
         self._target_pos: np.ndarray | None = None  # placed by the next step (the physics thread)
         self._cmd: tuple[CommandMsg, int] | None = None
         self.estopped = False
-        """Latched by an e-stop; cleared by the next damping command (the gateway's acknowledgement)."""
+        """Latched by an e-stop; cleared only by :meth:`clear_estop` (a reset message), never a command."""
         self.hand_state = np.zeros(2)
         self.damping = True
         """Whether the last step ran the damping mode."""
@@ -211,9 +212,7 @@ class SimRobot:
         self._first_cmd_ns: int | None = None
 
     def apply(self, cmd: CommandMsg, rx_ns: int) -> None:
-        """Take ``cmd`` (received at monotonic ``rx_ns``) as the latest command."""
-        if cmd.flags & CMD_FLAG_DAMPING:
-            self.estopped = False
+        """Take ``cmd`` (received at monotonic ``rx_ns``) as the latest command (ignored while e-stopped)."""
         self._cmd = (cmd, rx_ns)
         if self._first_cmd_ns is None:
             self._first_cmd_ns = rx_ns
@@ -244,8 +243,12 @@ class SimRobot:
         return self._first_cmd_ns is None or now - self._first_cmd_ns < self.hold_ns
 
     def estop(self) -> None:
-        """Enter damping until a damping command arrives."""
+        """Enter damping until :meth:`clear_estop`."""
         self.estopped = True
+
+    def clear_estop(self) -> None:
+        """Leave the e-stop latch (an operator's reset): the next fresh command drives again."""
+        self.estopped = False
 
     @property
     def q(self) -> np.ndarray:

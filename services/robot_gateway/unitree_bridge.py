@@ -12,8 +12,9 @@ Safety at the bridge, independent of the gateway's:
 - **Deadline**: without an accepted gateway command for ``deadline_periods`` gateway periods
   the bridge publishes damping (kp = 0, kd = ``damping_kd``) itself — never the last position
   target — until the next command. Before the first command it publishes damping too.
-- **E-stop**: any sample on the e-stop key latches damping, published at once, until the gateway
-  acknowledges with a damping command (as the sim robot does).
+- **E-stop**: any sample on the e-stop key latches damping, published at once, until a valid
+  reset arrives on ``.../reset`` (an operator's, passed on by the gateway; the robot ACL accepts
+  it only from ``gateway`` and ``operator``), as the sim robot does. No command clears it.
 - **Limits**: a command with a position target outside the joint's range, a torque beyond the
   effort limit or a negative gain is rejected whole (counted in ``limit_rejections``, logged),
   never clipped; the previous command keeps its deadline.
@@ -52,6 +53,7 @@ from protos.robot import (
     check_robot_id,
     decode_command,
     decode_estop,
+    decode_reset,
     encode_state,
 )
 from services.common.settings import CommonSettings
@@ -165,6 +167,9 @@ class UnitreeBridge:
         self.dry_run_logged = 0
         self.cmd_decoder = MessageDecoder("command", decode_command)
         self.estop_decoder = MessageDecoder("estop", decode_estop)
+        self.reset_decoder = MessageDecoder("reset", decode_reset)
+        self.resets = 0
+        """Valid resets received (each clears the e-stop latch)."""
         self._lock = threading.RLock()
         self._cmd: tuple[CommandMsg, int] | None = None
         self._estopped = False
@@ -191,6 +196,7 @@ class UnitreeBridge:
         self._subs = [
             subscribe_bytes(session, self.keys.cmd, self._on_cmd),
             subscribe_bytes(session, self.keys.estop, self._on_estop),
+            subscribe_bytes(session, self.keys.reset, self._on_reset),
         ]
 
     # ------------------------------------------------------------------ DDS side (listener thread)
@@ -259,8 +265,6 @@ class UnitreeBridge:
                 )
             return
         with self._lock:
-            if cmd.flags & CMD_FLAG_DAMPING:
-                self._estopped = False
             self._cmd = (cmd, rx)
             self.commands_accepted += 1
             if self.ready:
@@ -277,7 +281,16 @@ class UnitreeBridge:
             self._estopped = True
             if self.ready:
                 self._send(time.monotonic_ns())
-        logger.warning("e-stop: damping until the gateway acknowledges")
+        logger.warning("e-stop: damping until an operator reset")
+
+    def _on_reset(self, payload: bytes) -> None:
+        msg = self.reset_decoder.decode(payload)
+        if msg is None:  # malformed: counted; the latch holds
+            return
+        with self._lock:
+            self.resets += 1
+            self._estopped = False
+        logger.warning("reset from %s: e-stop latch cleared", msg.source)
 
     # ------------------------------------------------------------------ publishing
 
@@ -409,6 +422,7 @@ class UnitreeBridge:
             "damping_sent": self.damping_sent,
             "deadline_trips": self.deadline_trips,
             "estops": self.estops,
+            "resets": self.resets,
             "hand_commands_sent": self.hand_commands_sent,
             "dry_run": self.settings.dry_run,
             "publish_overruns": self.scheduler.stats.overruns,

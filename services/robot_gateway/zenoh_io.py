@@ -12,9 +12,21 @@ would trip it for nothing; 450 bytes at 500 Hz never congests a real link. E-sto
 ``RELIABLE`` with ``BLOCK`` so it is never dropped; so are the task command (gateway → robot
 side, once per start) and the Zenoh start request (operator → gateway).
 
-Access control: :func:`robot_acl` is the ACL the robot side (or the router) enforces: only an
-authenticated ``gateway`` user may put on ``cmd``, ``task`` and ``start`` (whatever moves the
-robot or its scene); docs/gateway.md shows it as JSON5.
+Authentication and access control (docs/operations.md "Zenoh security"): by default every
+session presents a user/password of ``services.common.zenoh_auth`` and checks connecting peers
+against its dictionary; a peer without valid credentials never gets a session (measured with
+eclipse-zenoh 1.10.2: no transport opens, so nothing it puts arrives). Zenoh's usrpwd
+authenticates the *connecting* peer to the *listening* one only, so an ACL subject by user name
+is enforced by the listener on its ingress: :func:`robot_acl` on the robot side (``cmd``,
+``task``, ``start`` only from ``gateway``; ``reset`` and ``estop`` from ``gateway`` and
+``operator``), :func:`gateway_acl` on the gateway side (``state`` only from ``robot``;
+``estop`` from ``operator`` and ``gateway``; ``reset`` and ``start`` from ``operator``). Both
+are "allow by default, deny every other named user": a link this process opened itself (to the
+endpoint it was told to connect to) carries no user name and is allowed, and every link a peer
+opened to our listener carries the user it authenticated as. Peers do not forward other peers'
+samples (peer-to-peer routing), so a put reaches a process only over a link it accepted (ACL'd)
+or opened (trusted endpoint). :func:`link_config` assembles all of it; ``credentials=None`` is
+``--insecure`` and is logged at WARNING.
 """
 
 from __future__ import annotations
@@ -27,16 +39,22 @@ from typing import Any
 
 import zenoh
 
-from protos.robot import EStopMsg, RobotKeys, encode_estop
+from protos.robot import EStopMsg, ResetMsg, RobotKeys, encode_estop, encode_reset
+from services.common.zenoh_auth import Credentials, Identity, dictionary_users
 
 __all__ = [
     "COMMAND_QOS",
     "ESTOP_QOS",
+    "GATEWAY_PUTTERS",
+    "ROBOT_PUTTERS",
     "STATE_QOS",
     "TASK_QOS",
     "RobotACL",
+    "gateway_acl",
+    "link_config",
     "open_session",
     "publish_estop",
+    "publish_reset",
     "robot_acl",
     "subscribe_bytes",
     "zenoh_config",
@@ -72,64 +90,76 @@ TASK_QOS: dict[str, Any] = {
 RobotACL = dict[str, Any]
 """A Zenoh ``access_control`` config section."""
 
-_ALL_MESSAGES = [
-    "put",
-    "delete",
-    "declare_subscriber",
-    "declare_queryable",
-    "query",
-    "reply",
-    "liveliness_token",
-    "liveliness_query",
-    "declare_liveliness_subscriber",
-]
+ROBOT_PUTTERS: dict[str, tuple[str, ...]] = {
+    "cmd": ("gateway",),
+    "task": ("gateway",),
+    "start": ("gateway",),
+    "reset": ("gateway", "operator"),
+    "estop": ("gateway", "operator"),
+    "state": ("robot",),
+    "status": ("gateway",),
+}
+"""Robot side: who may put on each ``dreamctl/robot/{id}/<key>`` (what moves the robot: gateway)."""
+GATEWAY_PUTTERS: dict[str, tuple[str, ...]] = {
+    "cmd": (),
+    "task": (),
+    "start": ("operator",),
+    "reset": ("operator",),
+    "estop": ("operator", "gateway"),
+    "state": ("robot",),
+    "status": (),
+}
+"""Gateway side: who may put on each key (the gateway's own puts are local, never ingress)."""
 
 
-def robot_acl(gateway_users: Sequence[str] = ("gateway",), robot_ids: str = "*") -> RobotACL:
-    """The access-control section that lets only ``gateway_users`` publish commands.
-
-    Default deny; everyone may exchange state, status and e-stop and declare subscribers
-    (including on ``cmd``, ``task`` and ``start``, so their subscribers are visible), but a
-    ``put`` or ``delete`` on ``dreamctl/robot/{robot_ids}/cmd`` (joint commands), ``.../task``
-    (the scene's task command) or ``.../start`` (a start request) arriving over the network is
-    allowed only from a transport authenticated as one of ``gateway_users``. Enforced by the instance that
-    holds this config (the robot, or the router every client goes through).
-
-    Args:
-        gateway_users: User names (Zenoh user/password auth) allowed to command.
-        robot_ids: Robot-id chunk of the key expressions, ``*`` for every robot.
-    """
-    prefix = f"dreamctl/robot/{robot_ids}"
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": [
+def _deny_acl(putters: dict[str, tuple[str, ...]], users: Sequence[str], robot_ids: str) -> RobotACL:
+    rules, subjects, policies = [], [], []
+    for key, allowed in putters.items():
+        denied = sorted(set(users) - set(allowed))
+        if not denied:
+            continue
+        rules.append(
             {
-                "id": "robot-telemetry",
-                "permission": "allow",
-                "messages": _ALL_MESSAGES,
-                "key_exprs": [f"{prefix}/state", f"{prefix}/status", f"{prefix}/estop"],
-            },
-            {
-                "id": "cmd-subscribe",
-                "permission": "allow",
-                "messages": ["declare_subscriber"],
-                "key_exprs": [f"{prefix}/cmd", f"{prefix}/task", f"{prefix}/start"],
-            },
-            {
-                "id": "cmd-publish",
-                "permission": "allow",
+                "id": f"put-{key}",
+                "permission": "deny",
                 "flows": ["ingress"],
                 "messages": ["put", "delete"],
-                "key_exprs": [f"{prefix}/cmd", f"{prefix}/task", f"{prefix}/start"],
-            },
-        ],
-        "subjects": [{"id": "anyone"}, {"id": "gateways", "usernames": list(gateway_users)}],
-        "policies": [
-            {"id": "telemetry", "rules": ["robot-telemetry", "cmd-subscribe"], "subjects": ["anyone"]},
-            {"id": "commanders", "rules": ["cmd-publish"], "subjects": ["gateways"]},
-        ],
+                "key_exprs": [f"dreamctl/robot/{robot_ids}/{key}"],
+            }
+        )
+        subjects.append({"id": f"not-{key}", "usernames": denied})
+        policies.append({"id": f"deny-{key}", "rules": [f"put-{key}"], "subjects": [f"not-{key}"]})
+    return {
+        "enabled": True,
+        "default_permission": "allow",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
     }
+
+
+def robot_acl(users: Sequence[str] = ("gateway", "robot", "operator"), robot_ids: str = "*") -> RobotACL:
+    """The robot side's ACL: only ``gateway`` moves the robot or its scene (:data:`ROBOT_PUTTERS`).
+
+    Allow by default; a ``put``/``delete`` arriving (ingress) from any of ``users`` (the user
+    names of the dictionary in use) that :data:`ROBOT_PUTTERS` does not list for that key is
+    dropped. Subscriptions and queries stay open to every authenticated peer.
+
+    Args:
+        users: Every user name a connecting peer can authenticate as (the dictionary's).
+        robot_ids: Robot-id chunk of the key expressions, ``*`` for every robot.
+    """
+    return _deny_acl(ROBOT_PUTTERS, users, robot_ids)
+
+
+def gateway_acl(users: Sequence[str] = ("gateway", "robot", "operator"), robot_ids: str = "*") -> RobotACL:
+    """The gateway side's ACL: state only from ``robot``, e-stop from operators (:data:`GATEWAY_PUTTERS`).
+
+    Args:
+        users: Every user name a connecting peer can authenticate as (the dictionary's).
+        robot_ids: Robot-id chunk of the key expressions, ``*`` for every robot.
+    """
+    return _deny_acl(GATEWAY_PUTTERS, users, robot_ids)
 
 
 def zenoh_config(
@@ -176,6 +206,52 @@ def zenoh_config(
     return config
 
 
+def link_config(
+    identity: Identity,
+    credentials: Credentials | None,
+    *,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    base_file: Path | None = None,
+    multicast: bool = False,
+    user: str | None = None,
+    password: str | None = None,
+) -> zenoh.Config:
+    """The Zenoh config of one process of the robot link: authenticated and ACL'd unless insecure.
+
+    Args:
+        identity: Who this process is; ``robot`` enforces :func:`robot_acl`, ``gateway``
+            :func:`gateway_acl`, ``operator`` none (it only puts e-stops and resets).
+        credentials: The credentials directory (``services.common.zenoh_auth``); None runs
+            without authentication or ACL (``--insecure``), logged at WARNING.
+        listen: Endpoints to listen on.
+        connect: Endpoints to connect to.
+        base_file: JSON5 config to start from (TLS: docs/operations.md).
+        multicast: Multicast scouting.
+        user: Present this user instead of ``identity`` (compose: the router's dictionary).
+        password: Its password (with ``user``).
+    """
+    if credentials is None:
+        logger.warning(
+            "ZENOH AUTHENTICATION AND ACL ARE OFF (--insecure): any peer that reaches %s can "
+            "command the robot, forge its state and clear an e-stop",
+            ", ".join([*listen, *connect]) or "this process",
+        )
+        return zenoh_config(listen=listen, connect=connect, base_file=base_file, multicast=multicast)
+    users = dictionary_users(credentials.dictionary)
+    acl = {"robot": robot_acl, "gateway": gateway_acl}.get(identity)
+    return zenoh_config(
+        listen=listen,
+        connect=connect,
+        base_file=base_file,
+        user=user or identity,
+        password=password if user else credentials.password(identity),
+        dictionary_file=credentials.dictionary,
+        acl=acl(users) if acl is not None else None,
+        multicast=multicast,
+    )
+
+
 def open_session(config: zenoh.Config) -> zenoh.Session:
     """Open a Zenoh session (raises ``zenoh.ZError`` on a bad config)."""
     session = zenoh.open(config)
@@ -188,6 +264,15 @@ def publish_estop(session: zenoh.Session, keys: RobotKeys, source: str, seq: int
     publisher = session.declare_publisher(keys.estop, **ESTOP_QOS)
     try:
         publisher.put(encode_estop(EStopMsg(seq=seq, source=source)))
+    finally:
+        publisher.undeclare()
+
+
+def publish_reset(session: zenoh.Session, keys: RobotKeys, source: str, seq: int = 1) -> None:
+    """Send one reset on ``keys.reset`` to the other peers (reliable, blocking)."""
+    publisher = session.declare_publisher(keys.reset, allowed_destination=zenoh.Locality.REMOTE, **ESTOP_QOS)
+    try:
+        publisher.put(encode_reset(ResetMsg(seq=seq, source=source)))
     finally:
         publisher.undeclare()
 

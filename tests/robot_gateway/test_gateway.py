@@ -189,6 +189,20 @@ def test_seq_gap_and_stale_state_damp_and_block_start(
     start_running(gateway)
 
 
+def test_a_lone_forged_state_is_dropped_not_a_stop(
+    rig: tuple[Gateway, StateStream, Commands, zenoh.Session],
+) -> None:
+    gateway, stream, _, robot_side = rig
+    start_running(gateway)
+    forged = StateMsg(seq=stream.seq + 1000, q=np.zeros(29))  # seq + 1000, and a pose far from the real one
+    robot_side.put(gateway.keys.state, encode_state(forged))
+    wait_for(lambda: gateway.status().state_outliers == 1)
+    time.sleep(0.1)
+    status = gateway.status()
+    assert status.mode == "running" and status.states_missed == 0, status.safety_events
+    assert status.last_state_seq < forged.seq  # never used as the latest state
+
+
 def test_tilt_damps_and_refuses_start(rig: tuple[Gateway, StateStream, Commands, zenoh.Session]) -> None:
     gateway, stream, _, _ = rig
     start_running(gateway)
@@ -214,6 +228,10 @@ def test_estop_over_zenoh_and_conflicts(
     assert gateway.status().safety_events[-1].detail == "e-stop from zenoh:test"
     wait_for(lambda: any(c.flags & CMD_FLAG_DAMPING for c in commands.since(t0)))
     gateway.load_policy(exported_policy["onnx"])  # allowed while damping
+    with pytest.raises(GatewayConflict, match="e-stop latched"):
+        gateway.start()
+    assert gateway.status().estop_latched
+    gateway.reset("test")
     start_running(gateway)
     robot_side.put(gateway.keys.estop, b"garbage")  # malformed, still a stop (fail-safe), and counted
     wait_for(lambda: gateway.mode == "damping")

@@ -18,7 +18,8 @@ import zenoh
 
 from protos.policy import PolicyFormat
 from protos.robot import CMD_FLAG_DAMPING, RobotKeys, decode_command
-from services.robot_gateway.zenoh_io import open_session, publish_estop, subscribe_bytes, zenoh_config
+from services.common.zenoh_auth import ensure_credentials, zenoh_credentials_dir
+from services.robot_gateway.zenoh_io import link_config, open_session, publish_estop, subscribe_bytes
 
 from .conftest import free_port
 
@@ -40,8 +41,11 @@ def system(
     tmp_path: Path,
     exported_policy: dict[PolicyFormat, Path],
 ) -> Iterator[tuple[subprocess.Popen[bytes], httpx.Client, zenoh.Session, list[tuple[float, object]]]]:
+    home = tmp_path / "home"
+    credentials = ensure_credentials(zenoh_credentials_dir(home))  # what sim robot and gateway use
     observer_ep = f"tcp/127.0.0.1:{free_port()}"
-    observer = open_session(zenoh_config(listen=[observer_ep]))  # the test's own view of the network
+    # the test's own view of the network, as the operator (the sim robot connects to it as robot)
+    observer = open_session(link_config("operator", credentials, listen=[observer_ep]))
     sim_ep, http_port = f"tcp/127.0.0.1:{free_port()}", free_port()
     log = tmp_path / "logs"
     log.mkdir()
@@ -58,12 +62,13 @@ def system(
             observer_ep,
             "--harness",
         ],
+        env=os.environ | {"DREAMCTL_HOME": str(home)},
         stdout=open(log / "sim.out", "wb"),  # noqa: SIM115
         stderr=subprocess.STDOUT,
     )
     env = os.environ | {
         "DREAMCTL_API_TOKEN": TOKEN,
-        "DREAMCTL_HOME": str(tmp_path / "home"),
+        "DREAMCTL_HOME": str(home),
         "DREAMCTL_DATA_ROOTS": str(exported_policy["torchscript"].parent),
         "DREAMCTL_GATEWAY_ROBOT_ID": robot_id,
         "DREAMCTL_GATEWAY_ZENOH_CONNECT": f"{sim_ep},{observer_ep}",
@@ -164,6 +169,12 @@ def test_policy_over_zenoh_with_safety(
     last = [c for _, c in list(commands)[-3:]]
     _wait(lambda: commands[-1][1].flags & CMD_FLAG_DAMPING, 1.0, "damping command")  # type: ignore[attr-defined]
     assert last
+    # latched: no start until an operator reset (which needs the token too)
+    response = client.post("/v1/control/start", headers=AUTH)
+    assert response.status_code == 409 and "reset" in response.text and _status(client)["estop_latched"]
+    assert client.post("/v1/control/reset").status_code == 401
+    assert client.post("/v1/control/reset", headers=AUTH).json() == {"mode": "damping"}
+    assert not _status(client)["estop_latched"]
 
     # e-stop over Zenoh
     _start(client)
@@ -171,6 +182,7 @@ def test_policy_over_zenoh_with_safety(
     _wait(lambda: _status(client)["mode"] == "damping", 2.0, "damping after Zenoh e-stop")
     events = _status(client)["safety_events"]
     assert events[-1]["detail"] == "e-stop from zenoh:integration"  # type: ignore[index]
+    assert client.post("/v1/control/reset", headers=AUTH).status_code == 200
 
     # killing the state stream: damping within the watchdog threshold (3 periods)
     _start(client)

@@ -4,6 +4,7 @@ import itertools
 import math
 
 import numpy as np
+import pytest
 
 from protos.robot import CMD_FLAG_DAMPING, CommandMsg
 from services.robot_gateway import safety
@@ -65,14 +66,16 @@ def test_watchdog_stale_gap_and_rearm() -> None:
     assert dog.check(50_000_000) is None
     assert dog.expiry_ns() == 63_000_000
     assert dog.check(64_000_000).kind == "stale_state"
-    dog.on_state(5, rx_ns=65_000_000)  # 3 and 4 lost
-    trip = dog.check(66_000_000)
+    assert not dog.on_state(5, rx_ns=65_000_000)  # 3 and 4 lost: held until the next state confirms it
+    assert dog.check(66_000_000).kind == "stale_state"  # a held state does not refresh the clock
+    assert dog.on_state(6, rx_ns=67_000_000)  # continues from 5: the jump was real
+    trip = dog.check(68_000_000)
     assert trip is not None and trip.kind == "seq_gap" and "2 missing" in trip.detail
-    assert dog.missed == 2
-    dog.on_state(6, rx_ns=67_000_000)
-    assert dog.check(68_000_000).kind == "seq_gap"  # latched until a new start
+    assert dog.missed == 2 and dog.outliers == 0
+    dog.on_state(7, rx_ns=69_000_000)
+    assert dog.check(70_000_000).kind == "seq_gap"  # latched until a new start
     dog.rearm()
-    assert dog.check(68_000_000) is None
+    assert dog.check(70_000_000) is None
 
 
 def test_watchdog_tolerance_and_restart() -> None:
@@ -80,8 +83,32 @@ def test_watchdog_tolerance_and_restart() -> None:
     dog.on_state(1, 0)
     dog.on_state(4, 1)  # 2 missing: tolerated
     assert dog.check(2) is None
-    dog.on_state(1, 3)  # sequence went backwards: the robot restarted
-    assert dog.check(4).kind == "seq_gap"
+    assert not dog.on_state(1, 3)  # sequence went backwards ...
+    assert dog.on_state(2, 4)  # ... and goes on from there: the robot restarted
+    assert dog.check(5).kind == "seq_gap"
+
+
+@pytest.mark.parametrize("outlier", [1002, 2, 1, 0])
+def test_a_lone_outlier_is_dropped_and_counted(outlier: int) -> None:
+    """A forged seq + 1000 (or a replayed old state) between two good states never trips the gap."""
+    dog = safety.Watchdog(max_age_ns=10**9)
+    for seq in (1, 2):
+        assert dog.on_state(seq, seq)
+    assert not dog.on_state(outlier, 3)
+    assert dog.last_seq == 2 and dog.last_rx_ns == 2  # nothing of it was taken
+    assert dog.on_state(3, 4)  # the stream goes on from 2
+    assert dog.check(5) is None and dog.outliers == 1 and dog.missed == 0
+    assert not dog.on_state(outlier + 5000, 6) and dog.on_state(4, 7)  # a second one, later
+    assert dog.check(8) is None and dog.outliers == 2
+
+
+def test_two_outliers_in_a_row_that_continue_each_other_trip_the_gap() -> None:
+    dog = safety.Watchdog(max_age_ns=10**9)
+    dog.on_state(1, 1)
+    assert not dog.on_state(1001, 2)
+    assert dog.on_state(1002, 3)
+    trip = dog.check(4)
+    assert trip is not None and trip.kind == "seq_gap" and "999 missing" in trip.detail
 
 
 def test_safety_log_is_bounded_and_counts() -> None:

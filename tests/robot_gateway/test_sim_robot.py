@@ -60,7 +60,7 @@ def test_no_command_or_stale_command_is_damping() -> None:
     assert np.abs(sim.q - q0).max() > 0.05  # damped, not held: the arms sag
 
 
-def test_estop_latches_until_a_damping_command() -> None:
+def test_estop_latches_until_a_reset_never_a_command() -> None:
     sim = SimRobot("none", harness=True)
     sim.apply(_hold(), rx_ns=0)
     sim.estop()
@@ -69,9 +69,13 @@ def test_estop_latches_until_a_damping_command() -> None:
     sim.apply(_hold(), rx_ns=1)
     sim.step(now_ns=1)
     assert sim.damping  # still latched
-    sim.apply(damping_command(sim.q, 8.0), rx_ns=2)
+    sim.apply(damping_command(sim.q, 8.0), rx_ns=2)  # the old "acknowledgement" (a forgeable command)
     sim.apply(_hold(), rx_ns=3)
     sim.step(now_ns=3)
+    assert sim.damping and sim.estopped
+    sim.clear_estop()  # an operator's reset message
+    sim.apply(_hold(), rx_ns=4)
+    sim.step(now_ns=4)
     assert not sim.damping
 
 

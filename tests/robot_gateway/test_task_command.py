@@ -23,12 +23,13 @@ from protos.embodiment import g1
 from protos.policy import AUTONOMOUS_OBSERVATION, REFERENCE_FILE, PolicyMetadata, default_metadata
 from protos.task_command import TaskCommandSpec
 from services.common.policy_export import build_rsl_rl_actor, export_rsl_rl_actor
+from services.common.zenoh_auth import ensure_credentials, zenoh_credentials_dir
 from services.robot_gateway.app import create_gateway_app
 from services.robot_gateway.config import GatewaySettings
 from services.robot_gateway.gateway import Gateway
 from services.robot_gateway.sim_node import SimNodeConfig, SimRobotNode
 from services.robot_gateway.sources import PolicySource
-from services.robot_gateway.zenoh_io import TASK_QOS, open_session, zenoh_config
+from services.robot_gateway.zenoh_io import TASK_QOS, link_config, open_session
 
 from .conftest import free_port
 
@@ -92,8 +93,9 @@ class Rig:
 @pytest.fixture
 def rig(robot_id: str, tmp_path: Path, autonomous_policy: Path) -> Iterator[Rig]:
     sim_ep, op_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
-    sim_session = open_session(zenoh_config(listen=[sim_ep]))
-    operator = open_session(zenoh_config(listen=[op_ep]))  # an operator's peer, for the Zenoh start
+    credentials = ensure_credentials(zenoh_credentials_dir(tmp_path / "home"))  # the gateway's too
+    sim_session = open_session(link_config("robot", credentials, listen=[sim_ep]))
+    operator = open_session(link_config("operator", credentials, listen=[op_ep]))  # for the Zenoh start
     config = SimNodeConfig(robot_id=robot_id, task="punch", physics_hz=200.0, state_hz=200.0, harness=True)
     node = SimRobotNode(config, sim_session)
     thread = threading.Thread(target=node.run, name="sim-robot", daemon=True)

@@ -23,7 +23,7 @@ from protos.errors import InvalidInput
 from protos.policy import PolicyFormat
 from protos.robot import CMD_FLAG_DAMPING, CommandMsg
 from services.robot_gateway import unitree_map as um
-from services.robot_gateway.zenoh_io import publish_estop
+from services.robot_gateway.zenoh_io import publish_estop, publish_reset
 
 from .conftest import free_port
 from .dds_fixtures import (  # noqa: F401
@@ -171,7 +171,7 @@ def test_out_of_range_target_is_counted_and_never_reaches_the_motors(
     assert b.limit_rejections == 3 - b.commands_missed and robot.crc_errors == 0
 
 
-def test_estop_latches_damping_until_acknowledged(
+def test_estop_latches_damping_until_an_operator_reset(
     dds_sim,  # noqa: F811
     bridge,  # noqa: F811
     test_gateway,  # noqa: F811
@@ -188,9 +188,14 @@ def test_estop_latches_damping_until_acknowledged(
     wait_for(lambda: b.estops == 1, 2.0, "e-stop at the bridge")
     gw.stream(0.3)  # position commands after the e-stop: ignored
     assert all(is_damping(m) for t, m in list(observer.samples) if t > t0 + 0.05)
-    gw.send(gw.command(flags=CMD_FLAG_DAMPING, kp=np.zeros(29), kd=np.full(29, 8.0)))  # acknowledgement
+    gw.send(gw.command(flags=CMD_FLAG_DAMPING, kp=np.zeros(29), kd=np.full(29, 8.0)))  # no longer unlatches
+    t1 = time.monotonic()
     gw.stream(0.3)
-    wait_for(lambda: not is_damping(observer.samples[-1][1]), 2.0, "commands after the acknowledgement")
+    assert all(is_damping(m) for t, m in list(observer.samples) if t > t1)
+    publish_reset(gw.session, gw.keys, "operator")
+    wait_for(lambda: b.resets == 1, 2.0, "reset at the bridge")
+    gw.stream(0.3)
+    wait_for(lambda: not is_damping(observer.samples[-1][1]), 2.0, "commands after the reset")
 
 
 def test_dry_run_publishes_nothing(dds_sim, bridge, test_gateway, observer, caplog) -> None:  # noqa: F811
@@ -233,6 +238,7 @@ def test_policy_through_gateway_bridge_and_dds_sim_robot(
     dds = ("--dds-domain", str(dds_domain), "--dds-interface", "lo")
     logs = {name: open(tmp_path / f"{name}.log", "wb") for name in ("sim", "bridge", "gateway")}  # noqa: SIM115
     sim_stats, bridge_stats = tmp_path / "sim.json", tmp_path / "bridge.json"
+    home = tmp_path / "home"  # bridge and gateway share its Zenoh credentials
     procs = [
         subprocess.Popen(
             [
@@ -263,14 +269,15 @@ def test_policy_through_gateway_bridge_and_dds_sim_robot(
                 "--stats-out",
                 str(bridge_stats),
             ],
-            env=os.environ | {"DREAMCTL_BRIDGE_START_TIMEOUT_S": "60"},
+            env=os.environ
+            | {"DREAMCTL_BRIDGE_START_TIMEOUT_S": "60", "DREAMCTL_HOME": str(tmp_path / "home")},
             stdout=logs["bridge"],
             stderr=subprocess.STDOUT,
         ),
     ]
     env = os.environ | {
         "DREAMCTL_API_TOKEN": TOKEN,
-        "DREAMCTL_HOME": str(tmp_path / "home"),
+        "DREAMCTL_HOME": str(home),
         "DREAMCTL_DATA_ROOTS": str(exported_policy["torchscript"].parent),
         "DREAMCTL_GATEWAY_ROBOT_ID": robot_id,
         "DREAMCTL_GATEWAY_ZENOH_CONNECT": bridge_ep,
@@ -330,7 +337,7 @@ def test_policy_through_gateway_bridge_and_dds_sim_robot(
     assert sim["crc_errors"] == 0 and sim["mode_machine_errors"] == 0
     assert sim["commands_applied"] > 3.0 * 100 * 0.5  # the bridge's 100 Hz stream reached the motors
     assert br["commands_accepted"] > 50 and br["limit_rejections"] == 0
-    assert br["estops"] == 0 and br["states_forwarded"] > 0  # the HTTP e-stop came as a damping command
+    assert br["estops"] == 1 and br["states_forwarded"] > 0  # the gateway passed the HTTP e-stop on
 
 
 @pytest.mark.parametrize(

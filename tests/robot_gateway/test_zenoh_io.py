@@ -1,18 +1,26 @@
-"""Zenoh access control: only the authenticated gateway user may publish on ``cmd``."""
+"""Zenoh authentication and the two ACLs of the robot link, on real loopback sessions.
+
+What eclipse-zenoh 1.10.2 does (measured here): a listener with a user/password dictionary
+opens no transport to a peer without credentials or with a wrong password (neither side lists
+the other, and nothing either puts arrives); usrpwd authenticates the connecting peer to the
+listener only, so the listener's ACL is the one that knows who is talking.
+"""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from pathlib import Path
 
+import pytest
 import zenoh
 
-from protos.robot import RobotKeys
+from protos.robot import EStopMsg, RobotKeys, encode_estop
 from services.robot_gateway.zenoh_io import (
     COMMAND_QOS,
     TASK_QOS,
+    gateway_acl,
     publish_estop,
+    publish_reset,
     robot_acl,
     subscribe_bytes,
 )
@@ -27,63 +35,114 @@ def _wait(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
     return predicate()
 
 
-def test_acl_rejects_an_unauthorised_command_publisher(
-    peers: Callable[..., zenoh.Session], robot_id: str, tmp_path: Path
+def _collect(session: zenoh.Session, keys: RobotKeys, names: list[str]) -> dict[str, list[bytes]]:
+    got: dict[str, list[bytes]] = {name: [] for name in names}
+    for name in names:
+        subscribe_bytes(session, getattr(keys, name), got[name].append)
+    return got
+
+
+def _put(session: zenoh.Session, key: str, payload: bytes) -> None:
+    publisher = session.declare_publisher(key, **TASK_QOS)
+    publisher.put(payload)
+    publisher.undeclare()
+
+
+@pytest.mark.parametrize("how", ["no credentials", "wrong password"])
+def test_a_peer_without_valid_credentials_gets_no_session(
+    linked: Callable[..., zenoh.Session], robot_id: str, how: str
 ) -> None:
-    dictionary = tmp_path / "users.txt"
-    dictionary.write_text("gateway:gw-secret-0123\noperator:op-secret-0123\n")
     keys = RobotKeys(robot_id)
-    robot = peers(listen=True, acl=robot_acl(), dictionary_file=dictionary, user="robot", password="x")
-    commands: list[bytes] = []
-    estops: list[bytes] = []
-    tasks: list[bytes] = []
-    subs = [
-        subscribe_bytes(robot, keys.cmd, commands.append),
-        subscribe_bytes(robot, keys.estop, estops.append),
-        subscribe_bytes(robot, keys.task, tasks.append),
-    ]
-    gateway = peers(user="gateway", password="gw-secret-0123")
-    operator = peers(user="operator", password="op-secret-0123")
-    assert _wait(lambda: len(robot.info.peers_zid()) == 2)
-    gw_pub = gateway.declare_publisher(keys.cmd, **COMMAND_QOS)
-    op_pub = operator.declare_publisher(keys.cmd, **COMMAND_QOS)
-    time.sleep(0.3)  # subscriber declarations reach the publishers
-    for _ in range(10):
-        gw_pub.put(b"from-gateway")
-        op_pub.put(b"from-operator")
-        time.sleep(0.01)
-    publish_estop(operator, keys, "operator")  # e-stop stays open to every authenticated peer
-    # moving the scene is the gateway's too
-    operator.declare_publisher(keys.task, **TASK_QOS).put(b'{"target_pos": [9, 9, 9]}')
-    gateway.declare_publisher(keys.task, **TASK_QOS).put(b'{"target_pos": [0.4, 0, 1]}')
-    assert _wait(lambda: len(commands) >= 10 and len(estops) >= 1 and len(tasks) >= 1)
-    time.sleep(0.2)
-    assert set(commands) == {b"from-gateway"}  # the operator's puts were dropped by the ACL
-    assert len(commands) == 10 and len(estops) == 1
-    assert tasks == [b'{"target_pos": [0.4, 0, 1]}']
-    for sub in subs:
-        sub.undeclare()
-
-
-def test_wrong_password_is_refused(peers: Callable[..., zenoh.Session], tmp_path: Path) -> None:
-    dictionary = tmp_path / "users.txt"
-    dictionary.write_text("gateway:gw-secret-0123\n")
-    robot = peers(listen=True, acl=robot_acl(), dictionary_file=dictionary, user="robot", password="x")
-    intruder = peers(user="gateway", password="guessed-wrong")
+    robot = linked("robot", listen=True)
+    got = _collect(robot, keys, ["cmd", "estop"])
+    if how == "no credentials":
+        intruder = linked("gateway", insecure=True)
+    else:
+        intruder = linked("gateway", password="guessed-wrong-0123")
     time.sleep(1.0)
     assert list(robot.info.peers_zid()) == [] and list(intruder.info.peers_zid()) == []
-
-
-def test_without_acl_anyone_can_command(peers: Callable[..., zenoh.Session], robot_id: str) -> None:
-    """The control case: the rejection above is the ACL's doing, not the topology's."""
-    keys = RobotKeys(robot_id)
-    robot = peers(listen=True)
-    commands: list[bytes] = []
-    sub = subscribe_bytes(robot, keys.cmd, commands.append)
-    operator = peers()
-    assert _wait(lambda: len(robot.info.peers_zid()) == 1)
-    pub = operator.declare_publisher(keys.cmd, **COMMAND_QOS)
+    intruder.declare_publisher(keys.cmd, **COMMAND_QOS).put(b"forged")
+    publish_estop(intruder, keys, "intruder")
     time.sleep(0.3)
-    pub.put(b"from-operator")
-    assert _wait(lambda: commands == [b"from-operator"])
-    sub.undeclare()
+    assert got == {"cmd": [], "estop": []}
+    operator = linked("operator")  # the control case: the right credentials connect
+    assert _wait(lambda: list(operator.info.peers_zid()) == [robot.zid()])
+
+
+def test_robot_acl_only_the_gateway_moves_the_robot(
+    linked: Callable[..., zenoh.Session], robot_id: str
+) -> None:
+    keys = RobotKeys(robot_id)
+    robot = linked("robot", listen=True)
+    got = _collect(robot, keys, ["cmd", "task", "start", "estop", "reset"])
+    peers = {who: linked(who) for who in ("gateway", "operator", "robot")}  # "robot": a stolen robot login
+    assert _wait(lambda: len(robot.info.peers_zid()) == 3)
+    time.sleep(0.3)  # subscriber declarations reach the publishers
+    for who, session in peers.items():
+        for name in ("cmd", "task", "start"):
+            _put(session, getattr(keys, name), who.encode())
+        publish_estop(session, keys, who)
+        publish_reset(session, keys, who)
+    assert _wait(lambda: len(got["reset"]) >= 2 and len(got["cmd"]) >= 1)
+    time.sleep(0.3)
+    assert got["cmd"] == got["task"] == got["start"] == [b"gateway"]
+    assert len(got["estop"]) == 2 and len(got["reset"]) == 2  # gateway and operator, never "robot"
+
+
+def test_gateway_acl_state_only_from_the_robot(linked: Callable[..., zenoh.Session], robot_id: str) -> None:
+    keys = RobotKeys(robot_id)
+    gateway = linked("gateway", listen=True)
+    got = _collect(gateway, keys, ["state", "estop", "reset", "start"])
+    peers = {who: linked(who) for who in ("robot", "operator", "gateway")}
+    assert _wait(lambda: len(gateway.info.peers_zid()) == 3)
+    time.sleep(0.3)
+    for who, session in peers.items():
+        _put(session, keys.state, who.encode())
+        _put(session, keys.start, who.encode())
+        _put(session, keys.estop, encode_estop(EStopMsg(source=who)))
+        publish_reset(session, keys, who)
+    assert _wait(lambda: len(got["estop"]) >= 2 and got["reset"] and got["state"])
+    time.sleep(0.3)
+    assert got["state"] == [b"robot"] and got["start"] == [b"operator"]
+    assert len(got["estop"]) == 2 and len(got["reset"]) == 1  # estop: operator + gateway; reset: operator
+
+
+def test_the_connecting_side_accepts_the_listener_it_chose(
+    linked: Callable[..., zenoh.Session], robot_id: str
+) -> None:
+    """``dreamctl up``: the gateway listens, the robot connects; its ACL lets the gateway's cmd in."""
+    keys = RobotKeys(robot_id)
+    gateway = linked("gateway", listen=True)
+    robot = linked("robot")
+    got = _collect(robot, keys, ["cmd"])
+    assert _wait(lambda: len(gateway.info.peers_zid()) == 1)
+    time.sleep(0.3)
+    gateway.declare_publisher(keys.cmd, **COMMAND_QOS).put(b"from-gateway")
+    assert _wait(lambda: got["cmd"] == [b"from-gateway"])
+
+
+def test_acls_deny_every_dictionary_user_the_table_does_not_list() -> None:
+    acl = robot_acl(["gateway", "robot", "operator", "extra"])
+    denied = {s["id"]: s["usernames"] for s in acl["subjects"]}
+    assert denied["not-cmd"] == ["extra", "operator", "robot"]
+    assert denied["not-reset"] == ["extra", "robot"]
+    assert acl["default_permission"] == "allow"
+    denied = {s["id"]: s["usernames"] for s in gateway_acl(["gateway", "robot", "operator"])["subjects"]}
+    assert denied["not-state"] == ["gateway", "operator"] and denied["not-cmd"] == [
+        "gateway",
+        "operator",
+        "robot",
+    ]
+
+
+def test_insecure_anyone_can_command(linked: Callable[..., zenoh.Session], robot_id: str) -> None:
+    """The control case: without credentials and ACL (``--insecure``) every put is delivered."""
+    keys = RobotKeys(robot_id)
+    robot = linked("robot", listen=True, insecure=True)
+    got = _collect(robot, keys, ["cmd"])
+    stranger = linked("operator", insecure=True)
+    assert _wait(lambda: len(robot.info.peers_zid()) == 1)
+    pub = stranger.declare_publisher(keys.cmd, **COMMAND_QOS)
+    time.sleep(0.3)
+    pub.put(b"from-anyone")
+    assert _wait(lambda: got["cmd"] == [b"from-anyone"])
