@@ -10,6 +10,12 @@ drivers::
 
 The locked waist joints' motors have zero gain: their commands move nothing (``tau_est`` 0).
 
+Damping (the robot's own, and a damping command: ``kp`` 0) is integrated implicitly, as joint
+damping (``dof_damping = kd``) under the ``implicitfast`` integrator, not as an explicit torque:
+``kd·dt / I`` is about 10 for a wrist (armature 0.0036 kg·m², kd 8, dt 5 ms), and an explicit
+``−kd·dq`` at 200 Hz made the "safe" mode shake the wrists and ankles at up to 30 rad/s
+(measured on the harnessed robot). The damping torque is reported in ``tau_est``.
+
 Without a fresh command (none yet, older than ``cmd_timeout_s``, or after an e-stop until an
 operator's reset arrives on the ``reset`` key: :meth:`SimRobot.clear_estop`; no command clears
 it) it holds the damping mode ``tau = −damping_kd·dq``.
@@ -182,6 +188,7 @@ class SimRobot:
         self._vadr = np.array([m.jnt_dofadr[j] for j in jids])
         self._act = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in JOINT_NAMES])
         self._effort = g1().effort_limit
+        self._damping_kd = np.zeros(len(JOINT_NAMES))  # the implicit joint damping in use
         self._quat, self._gyro = _sensor(m, "orientation_pelvis"), _sensor(m, "gyro_pelvis")
         self._accel = _sensor(m, "accelerometer_pelvis")
         self._pelvis = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "pelvis")
@@ -263,20 +270,31 @@ class SimRobot:
             d.mocap_pos[self._mocap], self._target_pos = self._target_pos, None
         q, dq = d.qpos[self._qadr], d.qvel[self._vadr]
         fresh = cmd is not None and now - cmd[1] <= self.cmd_timeout_ns
+        kd_implicit: np.ndarray | float
         if cmd is not None and fresh and not self.estopped:
             c = cmd[0]
-            tau = c.tau + c.kp * (c.q - q) + c.kd * (c.dq - dq)
             self.hand_state += self.hand_alpha * (c.hand_cmd - self.hand_state)
             self.damping = bool(c.flags & CMD_FLAG_DAMPING)
+            if self.damping and not c.kp.any():  # a damping command: its kd as joint damping
+                tau, kd_implicit = c.tau + c.kd * c.dq, c.kd
+            else:
+                tau, kd_implicit = c.tau + c.kp * (c.q - q) + c.kd * (c.dq - dq), 0.0
         else:
-            tau = -self.damping_kd * dq
+            tau, kd_implicit = np.zeros(len(JOINT_NAMES)), self.damping_kd
             self.damping = True
+        self._set_damping(kd_implicit)
         d.ctrl[self._act] = np.clip(tau, -self._effort, self._effort)
         held = self.held(now)
         mujoco.mj_step(self.model, d)
         if held:  # the gantry: pelvis pinned at its start pose, at rest
             d.qpos[:7], d.qvel[:6] = self._hold_pose, 0.0
             mujoco.mj_forward(self.model, d)
+
+    def _set_damping(self, kd: np.ndarray | float) -> None:
+        kd = np.broadcast_to(np.asarray(kd, dtype=np.float64), self._damping_kd.shape)
+        if not np.array_equal(kd, self._damping_kd):
+            self._damping_kd = kd.copy()
+            self.model.dof_damping[self._vadr] = self._damping_kd
 
     def state(self, seq: int) -> StateMsg:
         """The current state as a protocol message with sequence number ``seq``."""
@@ -291,7 +309,7 @@ class SimRobot:
             flags=flags,
             q=d.qpos[self._qadr].copy(),
             dq=d.qvel[self._vadr].copy(),
-            tau_est=d.actuator_force[self._act].copy(),
+            tau_est=d.actuator_force[self._act] - self._damping_kd * d.qvel[self._vadr],
             imu_quat=d.sensordata[self._quat].copy(),
             gyro=d.sensordata[self._gyro].copy(),
             accel=d.sensordata[self._accel].copy(),

@@ -79,6 +79,18 @@ def test_estop_latches_until_a_reset_never_a_command() -> None:
     assert not sim.damping
 
 
+def test_damping_is_stable_on_the_light_joints() -> None:
+    """Own damping (kd 8) integrated implicitly: an explicit -kd·dq at 200 Hz shook the wrists at 30 rad/s."""
+    sim = SimRobot("none", harness=True)
+    peak = 0.0
+    for i in range(600):  # 3 s with no command
+        sim.step(now_ns=i)
+        peak = max(peak, float(np.abs(sim.state(1).dq).max()))
+    assert sim.damping and peak < 1.0
+    state = sim.state(2)
+    np.testing.assert_allclose(state.tau_est, -8.0 * state.dq)  # the damping torque is reported
+
+
 def test_punch_target_pose_in_the_pelvis_frame() -> None:
     sim = SimRobot("punch", harness=True)
     state = sim.state(1)

@@ -101,7 +101,7 @@ def test_gateway_acl_state_only_from_the_robot(linked: Callable[..., zenoh.Sessi
         _put(session, keys.start, who.encode())
         _put(session, keys.estop, encode_estop(EStopMsg(source=who)))
         publish_reset(session, keys, who)
-    assert _wait(lambda: len(got["estop"]) >= 2 and got["reset"] and got["state"])
+    assert _wait(lambda: len(got["estop"]) >= 2 and bool(got["reset"]) and bool(got["state"]))
     time.sleep(0.3)
     assert got["state"] == [b"robot"] and got["start"] == [b"operator"]
     assert len(got["estop"]) == 2 and len(got["reset"]) == 1  # estop: operator + gateway; reset: operator
