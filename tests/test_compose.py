@@ -95,3 +95,62 @@ def test_every_environment_variable_is_read_by_a_settings_class() -> None:
         used.update(env if isinstance(env, dict) else (e.split("=")[0] for e in env))
     assert "DREAMCTL_API_TOKEN" in used
     assert used - known == set(), f"not read by any settings class: {sorted(used - known)}"
+
+
+def test_the_router_acl_lets_each_identity_put_only_its_keys(tmp_path: Path) -> None:
+    """deploy/zenoh-router.json5 on a real Zenoh router (eclipse-zenoh, router mode) on loopback."""
+    import socket
+    import time
+
+    import zenoh
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+    users = {"gateway": "gw-0123456789", "robot": "robot-0123456789", "operator": "op-0123456789"}
+    (tmp_path / "users.txt").write_text("".join(f"{u}:{p}\n" for u, p in users.items()))
+    text = (ROOT / "deploy" / "zenoh-router.json5").read_text()
+    text = text.replace("tcp/0.0.0.0:7447", endpoint).replace(
+        "/etc/zenoh/users.txt", str(tmp_path / "users.txt")
+    )
+    (tmp_path / "router.json5").write_text(text)
+    router = zenoh.open(zenoh.Config.from_file(str(tmp_path / "router.json5")))
+    clients: dict[str, zenoh.Session] = {}
+    got: set[tuple[str, str, str]] = set()  # (receiver, key, sender)
+    keys = ("cmd", "task", "state", "estop", "reset", "start")
+    try:
+        for who in (*users, "intruder"):
+            config = zenoh.Config()
+            config.insert_json5("mode", '"client"')
+            config.insert_json5("connect/endpoints", f'["{endpoint}"]')
+            config.insert_json5("scouting/multicast/enabled", "false")
+            if who not in users:  # no credentials: the router refuses the session
+                with pytest.raises(zenoh.ZError, match="Unable to connect"):
+                    zenoh.open(config)
+                continue
+            usrpwd = f'{{"user": "{who}", "password": "{users[who]}"}}'
+            config.insert_json5("transport/auth/usrpwd", usrpwd)
+            clients[who] = zenoh.open(config)
+        for who in ("gateway", "robot"):
+            for key in keys:
+                clients[who].declare_subscriber(
+                    f"dreamctl/robot/g1/{key}",
+                    lambda s, w=who, k=key: got.add((w, k, s.payload.to_bytes().decode())),
+                )
+        time.sleep(1.0)
+        for who, session in clients.items():
+            for key in keys:
+                session.put(f"dreamctl/robot/g1/{key}", who)
+        time.sleep(1.0)
+    finally:
+        for session in clients.values():
+            session.close()
+        router.close()
+    remote = {(r, k, s) for r, k, s in got if r != s}  # a client's own puts also reach it locally
+    assert {(k, s) for r, k, s in remote if r == "robot"} == {
+        ("cmd", "gateway"), ("task", "gateway"), ("estop", "gateway"), ("estop", "operator"),
+        ("reset", "gateway"), ("reset", "operator"), ("start", "operator"),
+    }  # fmt: skip
+    assert {(k, s) for r, k, s in remote if r == "gateway"} == {
+        ("state", "robot"), ("estop", "operator"), ("reset", "operator"), ("start", "operator"),
+    }  # fmt: skip

@@ -32,7 +32,9 @@ import zenoh
 
 from protos.policy import METADATA_FILES, PolicyMetadata
 from protos.robot import RobotKeys, decode_state
+from services.common.settings import load_settings
 from services.common.skill_check import SkillMonitor
+from services.common.zenoh_auth import ensure_credentials, zenoh_credentials_dir
 
 __all__ = [
     "PUNCH_TARGET_RANGE",
@@ -162,10 +164,17 @@ def run_on_sim_robot(
             if 0.0 <= t <= horizon_s:  # the run's own window, not the ramp-out after the stop
                 monitor.add(t, state)
 
+    # the gateway and the sim robot authenticate with <home>/zenoh (made here first, so both find
+    # it); our listener checks the sim robot against the same dictionary, as the operator
+    credentials = ensure_credentials(zenoh_credentials_dir(home or load_settings().home))
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("peer"))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{mport}"]))
+    usrpwd = {"user": "operator", "password": credentials.password("operator")}
+    conf.insert_json5(
+        "transport/auth/usrpwd", json.dumps(usrpwd | {"dictionary_file": str(credentials.dictionary)})
+    )
     session = zenoh.open(conf)
     sub = session.declare_subscriber(RobotKeys(robot_id).state, on_state)
     log_dir.mkdir(parents=True, exist_ok=True)

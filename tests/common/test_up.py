@@ -82,6 +82,17 @@ def test_dry_run_lists_the_plan_and_bad_counts_are_refused(tmp_path: Path) -> No
     lines = {line.split()[0]: line for line in out.stdout.splitlines()}
     assert "--checkpoint" not in lines["prior-api"], "no checkpoint yet: the server starts without one"
     assert lines["prior-train-worker-1"].split()[1:] == ["dreamctl", "prior", "train-worker"]
+    # zenoh: the port follows --base-port (two stacks side by side), auth on unless --insecure
+    assert (
+        "--listen tcp/127.0.0.1:9110" in lines["gateway"]
+        and "--connect tcp/127.0.0.1:9110" in lines["sim-robot"]
+    )
+    assert "--insecure" not in lines["gateway"] + lines["sim-robot"]
+    assert not (tmp_path / "zenoh").exists()  # a dry run creates nothing
+    out = _cli("up", "--dry-run", "--insecure", "--zenoh-port", "7600", home=tmp_path)
+    lines = {line.split()[0]: line for line in out.stdout.splitlines()}
+    assert "--insecure" in lines["gateway"] and "tcp/127.0.0.1:7600" in lines["sim-robot"]
+    assert "--insecure" in lines["sim-robot"] and "WARNING" in out.stdout
     (tmp_path / "checkpoints" / "demo-prior").mkdir(parents=True)
     out = _cli("up", "--dry-run", "--prior-train-workers", "0", home=tmp_path)
     lines = {line.split()[0]: line for line in out.stdout.splitlines()}
@@ -127,6 +138,9 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
         assert "prior-api          up" in text, "a fresh home: the prior server starts with no checkpoint"
         assert {"retarget-api", "retarget-worker-1", "trainer-api", "gateway"} <= set(pids), text
         assert "NOT HEALTHY" not in text, text
+        zenoh_dir = home / "zenoh"  # made by up before anything started: auth + ACL on by default
+        assert "zenoh     auth + ACL on" in text and oct(zenoh_dir.stat().st_mode & 0o777) == "0o700"
+        assert all(oct(f.stat().st_mode & 0o777) == "0o600" for f in zenoh_dir.glob("*.json"))
 
         os.kill(pids["retarget-worker-1"], signal.SIGKILL)
         os.kill(pids["retarget-api"], signal.SIGKILL)
