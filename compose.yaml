@@ -20,7 +20,8 @@ services:
       interval: 5s
       retries: 10
 
-  zenoh:
+  zenoh:   # auth + ACL (deploy/zenoh-router.json5): only user gateway puts cmd/task, only robot puts
+    # state, operator puts estop/reset/start; users from deploy/zenoh-users.txt (copy the example)
     image: eclipse/zenoh:1.10.2
     command: ["-c", "/etc/zenoh/router.json5"]
     volumes:
@@ -85,7 +86,7 @@ services:
     environment: { DREAMCTL_TRAINER_PRIOR_URL: "http://prior-api:8102" }
     deploy: { replicas: 1 }
 
-  gateway:
+  gateway:   # connects to the router as DREAMCTL_GATEWAY_ZENOH_USER (deploy/.env); never --insecure
     <<: *dreamctl
     command: ["serve", "gateway", "--host", "0.0.0.0", "--port", "8040"]
     ports: ["8040:8040"]
