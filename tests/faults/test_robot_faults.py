@@ -235,6 +235,7 @@ def test_unauthenticated_commands_move_no_joint(robot_stack: Stack) -> None:
     _forged_commands(q0, 0.6, *pubs)
     time.sleep(0.2)
     moved = float(np.abs(s.wire.elbow_since(t0) - q0).max())
+    accepted = sum(not st.flags & STATE_FLAG_DAMPING for t, st in list(s.wire.states) if t >= t0)
     time.sleep(0.3)
     # the control: the same commands from the gateway identity do move it
     gateway = s.peer("gateway", s.sim_ep)
@@ -246,8 +247,10 @@ def test_unauthenticated_commands_move_no_joint(robot_stack: Stack) -> None:
     control = float(np.abs(s.wire.elbow_since(t1) - q0).max())
     print(
         f"\n[fault a] unauthenticated + operator commands: left_elbow max |Δq| {moved:.4f} rad (own damped "
-        f"sag over as long before: {baseline:.4f}); the same commands as gateway: {control:.3f} rad"
+        f"sag over as long before: {baseline:.4f}; states with a command taken: {accepted}); "
+        f"the same commands as gateway: {control:.3f} rad"
     )
+    assert accepted == 0  # every state of the window in the robot's own damping: no command taken
     assert moved <= baseline + 0.01 and moved < 0.05
     assert control > 0.3
 
@@ -301,7 +304,8 @@ def test_malformed_payloads_are_counted_and_the_loop_lives(robot_stack: Stack) -
     errors = dict(status["decode_errors"])  # type: ignore[call-overload]
     print(f"\n[fault c] malformed: {errors}, ticks +{int(status['ticks']) - ticks}, mode {status['mode']}")  # type: ignore[call-overload]
     assert errors == {"state.size": 30, "state.magic": 15, "state.crc": 15, "reset.size": 30}
-    assert status["mode"] == "running" and int(status["ticks"]) > ticks + 10  # type: ignore[call-overload]
+    assert status["mode"] == "running"
+    _wait(lambda: int(s.status()["ticks"]) > ticks + 25, 10.0, "the loop ticking on")  # type: ignore[call-overload]
     assert status["state_outliers"] == 1  # only test b's: rejected payloads never reach the seq check
 
 
