@@ -33,7 +33,8 @@ from typing import Any
 
 from protos.embodiment import g1
 from protos.errors import InvalidInput
-from protos.policy import build_rsl_rl_actor, default_metadata, export_rsl_rl_actor
+from protos.policy import default_metadata
+from services.common.policy_export import build_rsl_rl_actor, export_rsl_rl_actor
 from services.robot_gateway.bench import _wait_start, free_port
 from services.robot_gateway.config import GatewaySettings
 from services.robot_gateway.dds_io import MAX_DOMAIN_ID
@@ -94,7 +95,8 @@ def _zenoh_chain(tmp: Path, policy: Path, duration_s: float, physics_hz: float) 
             *(sys.executable, "-m", "services.cli", "sim-robot", "--robot-id", robot_id, "--harness"),
             *("--listen", f"tcp/127.0.0.1:{port}", "--physics-hz", str(physics_hz)),
             *("--state-hz", str(physics_hz), "--duration", str(total), "--stats-out", str(stats_path)),
-        ]
+        ],
+        env=os.environ | {"DREAMCTL_HOME": str(tmp)},  # the gateway's Zenoh credentials (home=tmp)
     )
     settings = GatewaySettings(
         robot_id=robot_id,
@@ -144,7 +146,7 @@ def _bridge_chain(
             *("robot-bridge", "unitree", "--robot-id", robot_id, *dds, "--listen", f"tcp/127.0.0.1:{port}"),
             *("--publish-hz", str(publish_hz), "--latency-tag", "--stats-out", str(bridge_path)),
         ],
-        env=os.environ | {"DREAMCTL_BRIDGE_START_TIMEOUT_S": str(_START_S)},
+        env=os.environ | {"DREAMCTL_BRIDGE_START_TIMEOUT_S": str(_START_S), "DREAMCTL_HOME": str(tmp)},
     )
     settings = GatewaySettings(
         robot_id=robot_id,

@@ -26,7 +26,7 @@ import pytest
 import zenoh
 
 from protos.embodiment import JOINT_NAMES, NUM_JOINTS, g1
-from protos.policy import build_rsl_rl_actor, default_metadata, export_rsl_rl_actor
+from protos.policy import default_metadata
 from protos.robot import (
     CMD_FLAG_DAMPING,
     STATE_FLAG_DAMPING,
@@ -38,6 +38,7 @@ from protos.robot import (
     encode_command,
     encode_state,
 )
+from services.common.policy_export import build_rsl_rl_actor, export_rsl_rl_actor
 from services.common.zenoh_auth import Credentials, ensure_credentials, zenoh_credentials_dir
 from services.robot_gateway.safety import damping_command
 from services.robot_gateway.zenoh_io import (
