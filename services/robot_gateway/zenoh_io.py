@@ -175,8 +175,12 @@ def zenoh_config(
 ) -> zenoh.Config:
     """Build a peer-mode Zenoh config.
 
+    A peer listens only on ``listen``: without it Zenoh's default is ``tcp/[::]:0``, a random port
+    on every interface (measured with 1.10.2), which the sim robot of ``dreamctl up`` opened to the
+    whole network before issue 13.
+
     Args:
-        listen: Endpoints to listen on, e.g. ``tcp/127.0.0.1:7447``.
+        listen: Endpoints to listen on, e.g. ``tcp/127.0.0.1:7447`` (none: no listener).
         connect: Endpoints to connect to.
         base_file: JSON5 config to start from (TLS, router mode, ...); the arguments override it.
         user: User name presented to peers (user/password authentication).
@@ -190,7 +194,7 @@ def zenoh_config(
         config.insert_json5("mode", json.dumps("peer"))
     config.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
     config.insert_json5("scouting/gossip/enabled", json.dumps(multicast))
-    if listen:
+    if listen or base_file is None:  # none asked for: none at all (Zenoh's default is tcp/[::]:0)
         config.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))

@@ -8,6 +8,7 @@ listener only, so the listener's ACL is the one that knows who is talking.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 
@@ -23,6 +24,7 @@ from services.robot_gateway.zenoh_io import (
     publish_reset,
     robot_acl,
     subscribe_bytes,
+    zenoh_config,
 )
 
 
@@ -146,3 +148,12 @@ def test_insecure_anyone_can_command(linked: Callable[..., zenoh.Session], robot
     time.sleep(0.3)
     pub.put(b"from-anyone")
     assert _wait(lambda: got["cmd"] == [b"from-anyone"])
+
+
+def test_a_session_listens_only_where_asked() -> None:
+    """Zenoh's own default for a peer is tcp/[::]:0 (every interface); ours is no listener at all."""
+    assert json.loads(zenoh_config(connect=["tcp/127.0.0.1:7"]).get_json("listen/endpoints")) == []
+    assert json.loads(zenoh.Config().get_json("listen/endpoints"))["peer"] == ["tcp/[::]:0"]
+    assert json.loads(zenoh_config(listen=["tcp/127.0.0.1:7"]).get_json("listen/endpoints")) == [
+        "tcp/127.0.0.1:7"
+    ]
