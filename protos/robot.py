@@ -2,14 +2,15 @@
 
 Keys (DESIGN.md "Zenoh"; ``{id}`` checked by :func:`check_robot_id`), all real-time priority:
 ``dreamctl/robot/{id}/state`` (StateMsg, robot → gateway, express, block), ``.../cmd``
-(CommandMsg, gateway → robot, express, drop if congested), ``.../estop`` (EStopMsg, anyone,
-reliable, block), ``.../status`` (JSON :class:`GatewayStatus`, gateway → anyone, ~2 Hz),
+(CommandMsg, gateway → robot, express, drop if congested), ``.../estop`` (EStopMsg, operator or
+gateway, reliable, block), ``.../status`` (JSON :class:`GatewayStatus`, gateway → anyone, ~2 Hz),
 ``.../task`` (JSON :class:`protos.task_command.TaskCommand`, gateway → robot side, reliable: the
-accepted task command of an autonomous policy, for whoever places the task's object) and
+accepted task command of an autonomous policy, for whoever places the task's object),
 ``.../start`` (JSON :class:`protos.task_command.TaskCommand`, operator → gateway, reliable: the
 Zenoh twin of ``POST /v1/control/start``; a refused one is reported in the status) and
 ``.../reset`` (ResetMsg, operator → gateway → robot, reliable: the only message that clears an
-e-stop latch; a command never does).
+e-stop latch; a command never does). Who may put on each key is enforced by the ACLs of
+``services.robot_gateway.zenoh_io`` (docs/gateway.md "Zenoh access control").
 
 Every binary message is little-endian, packed, fixed size, and starts with the same 24-byte
 header; fields follow Unitree's ``LowState_`` / ``LowCmd_`` (per motor ``q, dq, tau_est`` and
