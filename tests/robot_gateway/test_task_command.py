@@ -157,7 +157,7 @@ def test_an_autonomous_policy_runs_from_an_http_task_command(rig: Rig, autonomou
         ({"command": {}}, "command.target_pos", "needs a target"),
         ({"command": {"target_pos": [0.9, 0.0, 1.0]}}, "command.target_pos", "x = 0.900 m is outside"),
         ({"command": {"target_pos": [0.4, 0.0, 0.3]}}, "command.target_pos", "z = 0.300 m is outside"),
-        ({"command": {"target_pos": [0.4, 0.0]}}, "body.command.target_pos", "3 finite numbers"),
+        ({"command": {"target_pos": [0.4, 0.0]}}, "body.command.target_pos", "at least 3 items"),
         ({"command": {"target_pos": [0.4, 0.0, "up"]}}, "body.command.target_pos.2", "number"),
         ({"command": {"target": [0.4, 0.0, 1.0]}}, "body.command.target", "Extra inputs"),
     ]
@@ -226,7 +226,7 @@ def test_the_zenoh_start_key_runs_the_same_validated_start(rig: Rig) -> None:
     time.sleep(0.5)  # the gateway's subscriber declaration reaches the operator
     refusals: list[tuple[bytes, str]] = [
         (b"{not json", "command: Invalid JSON"),
-        (b'{"target_pos": [0.4, 0.0]}', "command.target_pos: Value error, target_pos must be 3 finite"),
+        (b'{"target_pos": [0.4, 0.0]}', "command.target_pos: List should have at least 3 items"),
         (b'{"target_pos": [0.4, 0.9, 1.0]}', "command.target_pos: y = 0.900 m is outside"),
         (b"{}", "command.target_pos: this policy needs a target"),
     ]
