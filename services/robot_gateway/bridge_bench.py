@@ -95,7 +95,8 @@ def _zenoh_chain(tmp: Path, policy: Path, duration_s: float, physics_hz: float) 
             *(sys.executable, "-m", "services.cli", "sim-robot", "--robot-id", robot_id, "--harness"),
             *("--listen", f"tcp/127.0.0.1:{port}", "--physics-hz", str(physics_hz)),
             *("--state-hz", str(physics_hz), "--duration", str(total), "--stats-out", str(stats_path)),
-        ]
+        ],
+        env=os.environ | {"DREAMCTL_HOME": str(tmp)},  # the gateway's Zenoh credentials (home=tmp)
     )
     settings = GatewaySettings(
         robot_id=robot_id,
@@ -145,7 +146,7 @@ def _bridge_chain(
             *("robot-bridge", "unitree", "--robot-id", robot_id, *dds, "--listen", f"tcp/127.0.0.1:{port}"),
             *("--publish-hz", str(publish_hz), "--latency-tag", "--stats-out", str(bridge_path)),
         ],
-        env=os.environ | {"DREAMCTL_BRIDGE_START_TIMEOUT_S": str(_START_S)},
+        env=os.environ | {"DREAMCTL_BRIDGE_START_TIMEOUT_S": str(_START_S), "DREAMCTL_HOME": str(tmp)},
     )
     settings = GatewaySettings(
         robot_id=robot_id,
