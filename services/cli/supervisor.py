@@ -208,8 +208,13 @@ class Supervisor:
         """The children by name (live objects; read-only use)."""
         return dict(self._children)
 
-    def wait_healthy(self, timeout_s: float = 120.0) -> list[str]:
+    def wait_healthy(self, timeout_s: float = 120.0, also_poll: Sequence[Supervisor] = ()) -> list[str]:
         """Poll ``/healthz`` of every child with a URL (restarting crashed ones meanwhile).
+
+        Args:
+            timeout_s: How long to wait.
+            also_poll: Other supervisors to keep monitoring meanwhile (``dreamctl up``'s Redis:
+                a Redis that dies while the services start is restarted at once, not after).
 
         Returns:
             Names that did not answer 200 within ``timeout_s`` (empty when all are up).
@@ -217,6 +222,8 @@ class Supervisor:
         pending = {n for n, c in self._children.items() if c.spec.url}
         deadline = time.monotonic() + timeout_s
         while pending and time.monotonic() < deadline and not self._stopping.is_set():
+            for other in also_poll:
+                other.poll()
             self.poll()
             for name in sorted(pending):
                 if healthy(self._children[name].spec.url or ""):

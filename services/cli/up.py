@@ -219,7 +219,7 @@ def _up(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
     sup.start()
-    late = sup.wait_healthy()
+    late = sup.wait_healthy(also_poll=() if redis_sup is None else (redis_sup,))
     for s in specs:
         state = "NOT HEALTHY" if s.name in late else "up"
         print(f"{s.name:18s} {state:11s} {s.url or ''}", flush=True)

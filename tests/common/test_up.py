@@ -197,3 +197,37 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
         if proc.poll() is None:
             proc.kill()
         stop_embedded(home)
+
+
+def test_a_supervisor_polled_alongside_restarts_its_child_while_the_services_start(tmp_path: Path) -> None:
+    """``up``'s Redis is a separate supervisor: a Redis that dies while the APIs are still coming up
+    must be restarted then, not after the (up to 120 s) start-up wait."""
+    import os
+    import signal as sig
+    import time
+
+    from services.cli.supervisor import ServiceSpec, Supervisor, SupervisorOptions
+
+    fast = SupervisorOptions(backoff_s=0.2, poll_s=0.05)
+    redis_like = Supervisor(
+        [ServiceSpec("store", ("sleep",), command=("sleep", "60"))], tmp_path / "a", options=fast
+    )
+    never_up = Supervisor(
+        [ServiceSpec("api", ("sleep",), url="http://127.0.0.1:9/", command=("sleep", "60"))],
+        tmp_path / "b",
+        options=fast,
+    )
+    redis_like.start()
+    never_up.start()
+    try:
+        first = redis_like.states()["store"].pid
+        assert first is not None
+        os.kill(first, sig.SIGKILL)
+        t0 = time.monotonic()
+        late = never_up.wait_healthy(timeout_s=2.0, also_poll=(redis_like,))
+        assert late == ["api"] and time.monotonic() - t0 >= 1.9
+        store = redis_like.states()["store"]
+        assert store.restarts >= 1 and store.pid not in (None, first)
+    finally:
+        redis_like.stop()
+        never_up.stop()
