@@ -60,10 +60,7 @@ __all__ = [
     "ActionOffset",
     "ObsTerm",
     "PolicyFormat",
-    "PolicyInfo",
-    "PolicyLoadRequest",
     "PolicyMetadata",
-    "PolicyUpload",
     "check_against_robot",
     "default_metadata",
     "metadata_path_for",
@@ -394,55 +391,3 @@ def check_against_robot(
     if problems:
         message = "; ".join(f"{f}: {r}" for f, r in problems)
         raise InvalidInput(f"metadata.{problems[0][0]}", f"policy does not match the robot: {message}")
-
-
-class PolicyUpload(BaseModel):
-    """A policy sent inline: its metadata and the policy file, base64-encoded."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    metadata: PolicyMetadata
-    """The metadata (``policy_file`` names the file the data is stored as)."""
-    data_base64: str = Field(min_length=1)
-    """The policy file's bytes, standard base64."""
-
-
-class PolicyLoadRequest(BaseModel):
-    """Body of ``POST /v1/policies``: exactly one of ``artifact_id``, ``path``, ``upload``."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    artifact_id: str | None = None
-    """A trainer job's policy artifact: ``$DREAMCTL_HOME/policies/<artifact_id>/``."""
-    path: str | None = None
-    """A metadata file (or a policy artifact directory) under the data roots."""
-    upload: PolicyUpload | None = None
-    """The policy itself; checked against the robot, then stored as the artifact ``upload-<hash>``
-    (SHA-256 prefix of the file and its metadata); a refused upload leaves nothing."""
-
-    @model_validator(mode="after")
-    def _exactly_one(self) -> PolicyLoadRequest:
-        given = [n for n in ("artifact_id", "path", "upload") if getattr(self, n) is not None]
-        if len(given) != 1:
-            raise ValueError(f"give exactly one of artifact_id, path, upload (got {given or 'none'})")
-        return self
-
-
-class PolicyInfo(BaseModel):
-    """The loaded policy, as returned by ``POST /v1/policies``."""
-
-    task: str
-    """Task name."""
-    format: PolicyFormat
-    """File format."""
-    metadata_path: str
-    """The metadata file loaded: absolute inside the gateway; in API answers relative to
-    ``DREAMCTL_HOME`` (``policies/<id>/policy.pt.json``) or to the data root holding it."""
-    sha256: str
-    """Hash of the policy file."""
-    obs_dim: int
-    """Observation length."""
-    action_dim: int
-    """Action length."""
-    runtime: str
-    """Runtime executing it: ``torchscript``, ``onnxruntime`` or ``onnx-reference``."""

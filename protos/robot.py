@@ -49,14 +49,12 @@ import time
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Generic, Literal, TypeVar
+from typing import Generic, TypeVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from protos.embodiment import NUM_JOINTS
 from protos.errors import InvalidInput
-from protos.task_command import TaskCommand
 
 __all__ = [
     "CMD_FLAG_DAMPING",
@@ -77,13 +75,10 @@ __all__ = [
     "STATE_SIZE",
     "CommandMsg",
     "EStopMsg",
-    "GatewayMode",
-    "GatewayStatus",
     "MessageDecoder",
     "MessageError",
     "ResetMsg",
     "RobotKeys",
-    "SafetyEventInfo",
     "StateMsg",
     "check_robot_id",
     "decode_command",
@@ -479,77 +474,3 @@ class MessageDecoder(Generic[_M]):
             return None
         self.accepted += 1
         return msg
-
-
-GatewayMode = Literal["idle", "ramp_in", "running", "ramp_out", "damping"]
-"""Control-loop modes of the gateway (docs/gateway.md has the state machine)."""
-
-
-class SafetyEventInfo(BaseModel):
-    """One safety-layer event, as reported in :class:`GatewayStatus`."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    time_ns: int
-    """Wall-clock time of the event, ns since the epoch."""
-    kind: str
-    """``stale_state``, ``seq_gap``, ``tilt``, ``estop``, ``soft_limit``, ``action_clamp``, ..."""
-    detail: str = ""
-    """Human-readable detail (which joint, how old, who pressed e-stop)."""
-    mode_after: GatewayMode
-    """The mode the gateway is in after handling the event."""
-
-
-class GatewayStatus(BaseModel):
-    """Body of ``GET /v1/status`` and the JSON published on ``dreamctl/robot/{id}/status``."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    robot_id: str
-    """The controlled robot."""
-    mode: GatewayMode
-    """Current control mode."""
-    policy: str | None = None
-    """``task (file)`` of the loaded policy, or None."""
-    ticks: int = 0
-    """Control periods executed since start-up."""
-    loop_hz: float = 0.0
-    """Measured control rate over the last 100 periods, Hz."""
-    jitter_p50_ms: float = 0.0
-    """Median wake-up lateness against the absolute deadline, ms."""
-    jitter_p99_ms: float = 0.0
-    """99th percentile wake-up lateness, ms."""
-    compute_p99_ms: float = 0.0
-    """99th percentile of the per-period work (observation, inference, publish), ms."""
-    overruns: int = 0
-    """Periods whose work ran past the next deadline (the missed deadlines are skipped)."""
-    last_state_age_ms: float | None = None
-    """Age of the newest state by the gateway's receive clock, ms; None before the first state."""
-    last_state_seq: int = 0
-    """``seq`` of the newest state."""
-    commands_sent: int = 0
-    """Commands published."""
-    states_received: int = 0
-    """Valid states received."""
-    states_missed: int = 0
-    """States lost in transit, from gaps in ``seq``."""
-    state_outliers: int = 0
-    """States dropped as lone ``seq`` outliers (a jump not confirmed by the next state)."""
-    estop_latched: bool = False
-    """An e-stop latched the gateway in damping: start is refused until an operator reset."""
-    decode_errors: dict[str, int] = Field(default_factory=dict)
-    """Rejected payloads by ``<kind>.<code>`` (``state.magic``, ``estop.size``, ...)."""
-    safety_events: list[SafetyEventInfo] = Field(default_factory=list)
-    """Most recent safety events, oldest first (per-tick clamps at most once a second)."""
-    safety_counts: dict[str, int] = Field(default_factory=dict)
-    """Safety events so far by kind, every clamp counted."""
-    task_command: TaskCommand | None = None
-    """The task command of the current (or last) run of a policy with a task interface; None
-    before one, for other sources, and after a new policy is loaded."""
-    episode_t_s: float | None = None
-    """Episode clock of the policy: the t its next ``running`` tick observes, s (0 from a start
-    until ``running`` begins, then +1/control_hz per tick); None without a ``clock`` term."""
-    start_refusals: int = 0
-    """Start requests on the Zenoh ``start`` key refused (malformed, invalid command, conflict)."""
-    last_start_refusal: str | None = None
-    """Why the newest refused Zenoh start request was refused (``field: reason``)."""

@@ -12,36 +12,16 @@ from typing import Annotated
 
 import zenoh
 from fastapi import APIRouter, Depends, FastAPI, Request
-from pydantic import BaseModel, ConfigDict
 from starlette.exceptions import HTTPException
 
-from protos.policy import PolicyInfo, PolicyLoadRequest
-from protos.robot import GatewayMode, GatewayStatus
-from protos.task_command import TaskCommand
+from protos.api_gateway import ControlResponse, GatewayStatus, PolicyInfo, PolicyLoadRequest, StartRequest
 from services.common.app import create_app, metrics_registry, settings_dependency
 from services.common.settings import public_path
 from services.robot_gateway.config import GatewaySettings
 from services.robot_gateway.gateway import Gateway, GatewayConflict
 from services.robot_gateway.service import GatewayCollector, open_gateway, resolve_policy_request
 
-__all__ = ["ControlResponse", "StartRequest", "create_gateway_app"]
-
-
-class ControlResponse(BaseModel):
-    """Body returned by the control routes."""
-
-    mode: GatewayMode
-    """The gateway's mode after the request."""
-
-
-class StartRequest(BaseModel):
-    """Optional body of ``POST /v1/control/start``."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    command: TaskCommand | None = None
-    """The task command of an autonomous policy (its goal in the start frame), validated against
-    the policy's ``task_command`` spec; None for a policy without one, or a replay."""
+__all__ = ["create_gateway_app"]
 
 
 def get_gateway(request: Request) -> Gateway:

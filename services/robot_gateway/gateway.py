@@ -39,14 +39,12 @@ import numpy as np
 import zenoh
 from pydantic import ValidationError
 
+from protos.api_gateway import GatewayMode, GatewayStatus, PolicyInfo
 from protos.embodiment import G1Embodiment, g1
 from protos.errors import InvalidInput
-from protos.policy import PolicyInfo
 from protos.robot import (
     CommandMsg,
     EStopMsg,
-    GatewayMode,
-    GatewayStatus,
     MessageDecoder,
     ResetMsg,
     RobotKeys,

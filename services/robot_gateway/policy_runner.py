@@ -16,16 +16,10 @@ from typing import Protocol
 
 import numpy as np
 
+from protos.api_gateway import PolicyInfo
 from protos.embodiment import G1Embodiment
 from protos.errors import InvalidInput
-from protos.policy import (
-    METADATA_FILES,
-    REFERENCE_FILE,
-    REFERENCE_TERMS,
-    PolicyInfo,
-    PolicyMetadata,
-    check_against_robot,
-)
+from protos.policy import METADATA_FILES, REFERENCE_FILE, REFERENCE_TERMS, PolicyMetadata, check_against_robot
 from protos.reference_motion import ReferenceMotion
 from protos.trajectory import RobotTrajectory
 

@@ -20,8 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protos.api_gateway import GatewayMode, SafetyEventInfo
 from protos.embodiment import NUM_JOINTS
-from protos.robot import CMD_FLAG_DAMPING, CommandMsg, GatewayMode, SafetyEventInfo
+from protos.robot import CMD_FLAG_DAMPING, CommandMsg
 
 __all__ = [
     "Ramp",

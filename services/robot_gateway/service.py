@@ -15,8 +15,9 @@ import zenoh
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
 
+from protos.api_gateway import PolicyLoadRequest
 from protos.errors import InvalidInput
-from protos.policy import METADATA_FILES, PolicyLoadRequest
+from protos.policy import METADATA_FILES
 from services.common.artifacts import ArtifactKind, ArtifactStore
 from services.common.settings import resolve_data_path
 from services.common.zenoh_auth import Identity, ensure_credentials

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import torch
 
+from protos.api_gateway import PolicyLoadRequest
 from protos.embodiment import DOF27_JOINT_INDICES, JOINT_NAMES, g1
 from protos.errors import InvalidInput
 from protos.policy import (
     OBSERVATION_TERMS,
     SCHEMA,
     ObsTerm,
-    PolicyLoadRequest,
     PolicyMetadata,
     check_against_robot,
     default_metadata,

@@ -3,6 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from protos.api_gateway import GatewayStatus
 from protos.embodiment import NUM_JOINTS
 from protos.errors import InvalidInput
 from protos.robot import (
@@ -14,7 +15,6 @@ from protos.robot import (
     STATE_SIZE,
     CommandMsg,
     EStopMsg,
-    GatewayStatus,
     MessageDecoder,
     MessageError,
     RobotKeys,
