@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from protos.api_prior import decode_page_npz
 from protos.jobs import JobStatus
 from protos.trajectory import RobotTrajectory
 from services.common.queue import Worker
@@ -96,14 +97,14 @@ def test_batch_through_the_api_with_an_in_process_worker(client: TestClient) -> 
     last = client.get(f"/v1/batches/{bid}/trajectories", params={"offset": 2}).json()
     assert last["next_offset"] is None and [i["index"] for i in last["items"]] == [2]
 
-    z = np.load(
-        io.BytesIO(
-            client.get(f"/v1/batches/{bid}/trajectories", headers={"Accept": "application/x-npz"}).content
-        )
-    )
+    raw = client.get(f"/v1/batches/{bid}/trajectories", headers={"Accept": "application/x-npz"}).content
+    z = np.load(io.BytesIO(raw))
     assert str(z["schema"]) == "dreamctl.prior_batch_page/1" and z["joint_pos"].shape == (3, 48, 29)
     np.testing.assert_allclose(z["joint_pos"][0], item["trajectory"]["joint_pos"], atol=1e-12)
     assert json.loads(str(z["page"]))["total"] == 3
+    info, trajs = decode_page_npz(raw)  # what the trainer reads: typed by protos
+    assert (info.batch, info.total, info.next_offset) == (bid, 3, None) and len(trajs) == 3
+    assert trajs[0].meta["task"]["task"] == "drawer_open" and trajs[0].source == "prior batch item 0"
 
     # the artifact the trainer pulls: manifest + RobotTrajectory files, immutable
     home = Path(client.app.state.settings.home)  # type: ignore[attr-defined]

@@ -11,13 +11,10 @@ Redis and the store for them. A model a training commits is served by id at once
 
 from __future__ import annotations
 
-import io
-import json
 from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
-import numpy as np
 import redis
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -27,13 +24,13 @@ from pydantic_core import to_jsonable_python
 from protos.api import ErrorBody
 from protos.api_prior import (
     NPZ_MEDIA_TYPE,
-    PAGE_NPZ_SCHEMA,
     BatchCreated,
     BatchStatus,
     BatchTrajectory,
     CreateBatchRequest,
     FilterResult,
     ModelList,
+    PageInfo,
     PriorTrainRequest,
     PriorTrainStatus,
     SampleRequest,
@@ -41,9 +38,8 @@ from protos.api_prior import (
     TaskInfo,
     TaskList,
     TrajectoryPage,
+    encode_page_npz,
 )
-from protos.embodiment import JOINT_NAMES
-from protos.motion import FEATURE_FPS
 from services.common.app import ArtifactIdPath, metrics_registry, settings_dependency, store_service
 from services.common.app import create_app as create_service_app
 from services.common.artifacts import ArtifactStore
@@ -245,6 +241,9 @@ def get_batch_trajectories(
             {"message": f"batch {batch_id!r} is not finished yet", "code": "not_ready", "field": "batch_id"},
         ) from None
     nxt = offset + len(rows) if offset + len(rows) < total else None
+    if _wants_npz(request):  # arrays as arrays: no JSON page is built
+        info = PageInfo(batch=batch_id, offset=offset, limit=limit, total=total, next_offset=nxt)
+        return Response(encode_page_npz(info, rows), media_type=NPZ_MEDIA_TYPE)
     items = [
         BatchTrajectory(
             index=i,
@@ -257,8 +256,6 @@ def get_batch_trajectories(
     page = TrajectoryPage(
         batch=batch_id, offset=offset, limit=limit, total=total, next_offset=nxt, items=items
     )
-    if _wants_npz(request):
-        return Response(_page_npz(page, rows), media_type=NPZ_MEDIA_TYPE)
     return Response(page.model_dump_json(), media_type="application/json")
 
 
@@ -313,35 +310,6 @@ def cancel_training(job_id: ArtifactIdPath, service: TrainingsDep) -> PriorTrain
         return service.status(job_id)
     except KeyError:
         raise _no_training(job_id) from None
-
-
-def _page_npz(page: TrajectoryPage, rows: list[tuple[int, Any]]) -> bytes:
-    ts = [t for _, t in rows]
-    T = ts[0].num_frames if ts else 0
-    arrays = {
-        "schema": np.array(PAGE_NPZ_SCHEMA),
-        "fps": np.array(FEATURE_FPS),
-        "joint_names": np.array(JOINT_NAMES),
-        "index": np.array([i for i, _ in rows], dtype=np.int64),
-        "root_pos": np.stack([t.root_pos for t in ts]) if ts else np.zeros((0, T, 3)),
-        "root_quat": np.stack([t.root_quat for t in ts]) if ts else np.zeros((0, T, 4)),
-        "joint_pos": np.stack([t.joint_pos for t in ts]) if ts else np.zeros((0, T, len(JOINT_NAMES))),
-        "hand_state": np.stack([t.hand_state for t in ts]) if ts else np.zeros((0, T, 2)),
-        "items": np.array(
-            json.dumps(
-                [
-                    {"index": i.index, "instance": i.instance, "filters": [f.model_dump() for f in i.filters]}
-                    for i in page.items
-                ]
-            )
-        ),
-        "page": np.array(
-            json.dumps(page.model_dump(include={"batch", "offset", "limit", "total", "next_offset"}))
-        ),
-    }
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)  # type: ignore[arg-type]
-    return buf.getvalue()
 
 
 def _metrics(app: FastAPI) -> dict[str, Any]:
