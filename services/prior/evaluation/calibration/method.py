@@ -1,168 +1,31 @@
-"""Prompt calibration vs pre-retargeting (paper §"Inference-Time Prompt Calibration vs. Pre-retargeting").
+"""The prompt-calibration method, and the metrics of a method.
 
-The baseline keeps a *human-space* motion model and calibrates the prompt instead of retargeting
-the data first: for each task prompt (robot-space constraints in the start frame, from a task
-template) and each scale factor f of a grid, the human model is sampled with every constraint
-multiplied by f; each candidate human clip is retargeted to the G1 with the shared solver
-(``services.common.kinematics.retarget``: the 13 correspondences, the retarget service's weights,
-the fixed human → robot scale of the training subjects); the candidate whose robot keypoints (FK)
-are closest to the robot-space constraints is kept and screened by the task's post-optimisation
-and filters (``services.prior.tasks.screening.screen``). The comparison is our robot-space prior on
-the same prompts and seeds (fast preset, F_post, the same screening).
-
-The human model is the prior's model and training loop unchanged, trained on the source human
-keypoints of a robot-space dataset (``protos.robot_dataset`` ``source_keypoints``) encoded by
-``services.common.motion_features.encode_human_features`` with their own mean/std. Its checkpoint
-directory holds ``human_space.json`` (dataset, retarget scale) beside the usual files.
-
-Metrics per method (docs/prior.md): FID of the kept trajectories' robot features against every
-window of the dataset (the robot-space evaluator, ``services.prior.evaluation.embedding``), Control L2 (m,
-robot keypoints by FK vs the constraints, before post-optimisation), valid-trajectory % (kept
-trajectories passing every filter), samples drawn per valid trajectory, and wall time.
+Sample the human model with scaled constraints, retarget each candidate with the shared solver,
+keep the closest. Part of ``services.prior.evaluation.calibration``.
 """
 
 from __future__ import annotations
 
-import json
 import logging
-import os
-import platform
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, replace
-from datetime import UTC, datetime
-from pathlib import Path
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
 from protos import embodiment as emb
 from protos.errors import InvalidInput
-from protos.human import REQUIRED_HUMAN_JOINTS
-from protos.motion import MAX_FRAMES, feature_statistics
-from services.common.motion_features import encode_human_features
-from services.prior.training.data import MotionClip
+from protos.motion import MAX_FRAMES
+from services.prior.evaluation.calibration.data import _FEATURE_FRAMES, _HUMAN_IDX
 
-__all__ = [
-    "HUMAN_META",
-    "REPORT_SCHEMA",
-    "SCALE_GRID",
-    "CalibConfig",
-    "HumanData",
-    "control_l2",
-    "default_scales",
-    "load_human_data",
-    "read_human_meta",
-    "report_markdown",
-    "retarget_human",
-    "run_baseline",
-    "run_files",
-    "train_human_model",
-]
+__all__ = ["SCALE_GRID", "CalibConfig", "control_l2", "default_scales", "retarget_human", "robot_keypoints"]
 
 log = logging.getLogger(__name__)
 
-HUMAN_META = "human_space.json"
-"""File in a human-space checkpoint directory: what it was trained on and its retarget scale."""
-REPORT_SCHEMA = "dreamctl.prior_baseline_calib/1"
-"""``schema`` of the report."""
+
 SCALE_GRID: tuple[float, ...] = (0.85, 0.925, 1.0, 1.075, 1.15)
 """Default search grid, as multiples of the human/robot height ratio (±15 % in 7.5 % steps)."""
-_HUMAN_IDX = [emb.FEATURE_KEYPOINT_NAMES.index(n) for n in REQUIRED_HUMAN_JOINTS]
-_FEATURE_FRAMES = tuple(f for _, f in emb.FEATURE_KEYPOINTS)
-
-
-@dataclass(frozen=True)
-class HumanData:
-    """Human-space training data of a robot-space dataset.
-
-    Attributes:
-        clips: Human features (``encode_human_features``) and captions of every window with a source.
-        mean: (263,) feature mean.
-        std: (263,) feature std (per-group averaged, ``protos.motion.feature_statistics``).
-        retarget_scale: Median human → robot length scale of those windows.
-    """
-
-    clips: list[MotionClip]
-    mean: np.ndarray
-    std: np.ndarray
-    retarget_scale: float
-
-    @property
-    def subject_height_m(self) -> float:
-        """The training subjects' height implied by the scale: robot height / scale."""
-        return emb.ROBOT_HEIGHT_M / self.retarget_scale
-
-
-def load_human_data(dataset: Path, split: str | None = "train") -> HumanData:
-    """Human features of a dataset's windows that have source keypoints.
-
-    Raises:
-        InvalidInput: No dataset there, or none of its windows has source keypoints (field ``--dataset``).
-    """
-    from protos.robot_dataset import RobotSpaceDataset
-
-    if not (Path(dataset) / "manifest.json").is_file():
-        raise InvalidInput("--dataset", f"{dataset} is not a robot-space dataset (no manifest.json)")
-    clips, scales = [], []
-    for s in RobotSpaceDataset(dataset, split=split):
-        if s.source_keypoints is None or s.retarget_scale is None:
-            continue
-        feats = encode_human_features(s.source_keypoints[: s.length + 1])
-        clips.append(MotionClip(feats, tuple(dict.fromkeys(t.text for t in s.texts if t.text))))
-        scales.append(s.retarget_scale)
-    if not clips:
-        raise InvalidInput(
-            "--dataset", f"{dataset} has no {split or 'any'} windows with source keypoints (rebuild it)"
-        )
-    mean, std = feature_statistics([c.features for c in clips])
-    return HumanData(clips, mean, std, float(np.median(scales)))
-
-
-def train_human_model(
-    data: HumanData, out: Path, config: Any, dataset: Path | None = None, progress: bool = True
-) -> Path:
-    """Train the prior's model on human features (``services.prior.training.loop.train`` unchanged).
-
-    Args:
-        data: ``load_human_data``'s result.
-        out: Checkpoint directory (resumed if present).
-        config: A ``services.prior.training.loop.TrainConfig``.
-        dataset: Recorded in ``human_space.json``.
-        progress: Show a progress bar.
-
-    Returns:
-        ``out``, with ``human_space.json`` written.
-    """
-    from services.prior.training.loop import train
-
-    out = Path(out)
-    train(out, {"human": data.clips}, {"human": 1.0}, data.mean, data.std, config, progress=progress)
-    meta = {
-        "space": "human",
-        "dataset": str(dataset) if dataset is not None else None,
-        "windows": len(data.clips),
-        "retarget_scale": data.retarget_scale,
-        "subject_height_m": data.subject_height_m,
-        "train": asdict(config),
-    }
-    (out / HUMAN_META).write_text(json.dumps(meta, indent=2))
-    return out
-
-
-def read_human_meta(checkpoint: Path) -> dict[str, Any]:
-    """``human_space.json`` of a human-space checkpoint.
-
-    Raises:
-        InvalidInput: Not a human-space checkpoint (field ``--human-checkpoint``).
-    """
-    path = Path(checkpoint) / HUMAN_META
-    if not (Path(checkpoint) / "config.json").is_file() or not path.is_file():
-        raise InvalidInput(
-            "--human-checkpoint", f"{checkpoint} is not a human-space checkpoint (no {HUMAN_META})"
-        )
-    meta: dict[str, Any] = json.loads(path.read_text())
-    return meta
 
 
 @dataclass(frozen=True)
@@ -504,161 +367,3 @@ def _metrics(
         "generate_s": method.generate_s,
         "screen_s": screen_s,
     }
-
-
-_NOTES = (
-    "FID uses the project's robot-space evaluator (services.prior.evaluation.embedding) on robot features of "
-    "the kept trajectories against every window of the dataset; with the tiny demo data (tens of "
-    "windows, one sample per prompt) it is noisy: compare methods run together, not across runs.",
-    "Control L2: mean distance of the robot's keypoints (FK) to the robot-space constraints on the "
-    "constrained entries, before post-optimisation; valid % counts kept trajectories passing every "
-    "task filter after post-optimisation (services.prior.tasks.screening.screen).",
-    "samples_per_valid: candidates drawn (prompt calibration: one per scale per prompt; the robot "
-    "model: one per prompt) divided by valid trajectories; null when none is valid.",
-)
-
-
-def run_baseline(
-    robot_pipe: Any,
-    human_pipe: Any,
-    evaluator: Any,
-    reference_features: Sequence[np.ndarray],
-    retarget_scale: float,
-    config: CalibConfig | None = None,
-    meta: Mapping[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Run both methods on the same prompts and seeds and report them side by side.
-
-    Args:
-        robot_pipe: The robot-space prior (``services.prior.sampling.pipeline.PriorPipeline``).
-        human_pipe: The human-space model (same class, human features).
-        evaluator: The robot-space evaluator (``services.prior.evaluation.embedding.Evaluator``).
-        reference_features: Raw robot features of the dataset's windows (FID's reference).
-        retarget_scale: Human → robot scale of the human model's subjects.
-        config: Options.
-        meta: Extra top-level report fields.
-
-    Returns:
-        The JSON-ready report (``REPORT_SCHEMA``; keys in docs/prior.md).
-    """
-    from services.prior.sampling.guidance import PRESETS
-    from services.prior.tasks import get_task
-
-    cfg = config or CalibConfig()
-    cfg.validate()
-    if not retarget_scale > 0:
-        raise InvalidInput("retarget_scale", f"must be > 0, got {retarget_scale}")
-    scales = cfg.scales or default_scales(retarget_scale)
-    template = get_task(cfg.task)
-    samples = [template.sample(cfg.seed + p, cfg.num_frames) for p in range(cfg.num_prompts)]
-    hint, mask = _hints(samples)
-    t0 = time.perf_counter()
-    reference = evaluator.embed_motions(list(reference_features))
-    calib = _calibrate(human_pipe, samples, hint, mask, scales, retarget_scale, cfg)
-    robot, robot_best = _robot(robot_pipe, samples, hint, mask, cfg)
-    methods = {
-        "prompt_calib": _metrics(calib, samples, hint, mask, evaluator, reference, cfg),
-        "pre_retarget": _metrics(robot, samples, hint, mask, evaluator, reference, cfg),
-    }
-    if cfg.robot_best_of > 1:
-        methods["pre_retarget_best_of"] = _metrics(robot_best, samples, hint, mask, evaluator, reference, cfg)
-    prompts = [
-        {
-            "index": p,
-            "seed": cfg.seed + p,
-            "params": s.instance.params,
-            "events": s.instance.events,
-            "prompt_calib": calib.per_prompt[p],
-            "pre_retarget": robot.per_prompt[p],
-            **({"pre_retarget_best_of": robot_best.per_prompt[p]} if cfg.robot_best_of > 1 else {}),
-        }
-        for p, s in enumerate(samples)
-    ]
-    import torch
-
-    return {
-        "schema": REPORT_SCHEMA,
-        "created_at": datetime.now(UTC).isoformat(),
-        **dict(meta or {}),
-        "task": cfg.task,
-        "text": template.text,
-        "config": asdict(cfg),
-        "guidance": PRESETS[cfg.preset].to_dict(),
-        "retarget_scale": retarget_scale,
-        "height_ratio": 1.0 / retarget_scale,
-        "scales": list(scales),
-        "reference_windows": len(reference),
-        "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(),
-            "torch_threads": torch.get_num_threads(),
-        },
-        "methods": methods,
-        "prompts": prompts,
-        "total_s": time.perf_counter() - t0,
-        "notes": list(_NOTES),
-    }
-
-
-def run_files(
-    checkpoint: Path,
-    human_checkpoint: Path,
-    evaluator: Path,
-    reference_features: Sequence[np.ndarray],
-    retarget_scale: float,
-    config: CalibConfig,
-    out: Path,
-    meta: Mapping[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Load both models and the evaluator, ``run_baseline``, write ``out`` (JSON) and its ``.md`` table."""
-    from services.common.artifacts import atomic_write_json
-    from services.prior.evaluation.embedding import load_evaluator
-    from services.prior.sampling.pipeline import load_pipeline
-
-    t0 = time.perf_counter()
-    robot, human, ev = load_pipeline(checkpoint), load_pipeline(human_checkpoint), load_evaluator(evaluator)
-    info = {
-        "checkpoint": str(checkpoint),
-        "human_checkpoint": str(human_checkpoint),
-        "evaluator": {"path": str(evaluator), **ev.meta},
-        **dict(meta or {}),
-        "load_s": time.perf_counter() - t0,
-    }
-    report = run_baseline(robot, human, ev, reference_features, retarget_scale, config, info)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out, report)
-    out.with_suffix(".md").write_text(report_markdown(report))
-    log.info("wrote %s", out)
-    return report
-
-
-_ROWS = (
-    ("Prompt-Calib. (human model, best of the scales)", "prompt_calib"),
-    ("Pre-retargeting (robot model, 1 sample)", "pre_retarget"),
-    ("Pre-retargeting (robot model, best of n)", "pre_retarget_best_of"),
-)
-
-
-def _fmt(value: Any, digits: int = 3) -> str:
-    return "–" if value is None else f"{value:.{digits}f}" if isinstance(value, float) else str(value)
-
-
-def report_markdown(report: Mapping[str, Any]) -> str:
-    """The comparison table of a report (one row per method)."""
-    head = (
-        "| Method | FID ↓ | Ctrl L2 (m) ↓ | Valid Traj. (%) ↑ | samples / valid ↓ "
-        "| samples drawn | wall (s) |\n"
-        "|---|---|---|---|---|---|---|\n"
-    )
-    lines = []
-    for label, key in _ROWS:
-        if key not in report["methods"]:
-            continue
-        m = report["methods"][key]
-        lines.append(
-            f"| {label} | {_fmt(m['fid'])} | {_fmt(m['control_l2_m'])} | {_fmt(m['valid_pct'], 1)} | "
-            f"{_fmt(m['samples_per_valid'], 1)} | {m['samples_drawn']} | {_fmt(m['wall_s'], 1)} |"
-        )
-    return head + "\n".join(lines) + "\n"
