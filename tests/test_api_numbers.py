@@ -19,7 +19,7 @@ from fastapi.routing import APIRoute
 from pydantic import TypeAdapter
 
 from protos.api import FiniteJsonObject, non_finite_key
-from services.prior.api.app import router as prior_router
+from services.prior.api import batches, catalog, samples, trainings
 from services.prior.api.web import robot_router
 from services.retarget.app import router as retarget_router
 from services.retarget.formats import FormatOptions
@@ -28,7 +28,7 @@ from services.trainer.app import router as trainer_router
 
 ROUTERS: dict[str, list[APIRouter]] = {
     "retarget": [retarget_router],
-    "prior": [prior_router, robot_router],
+    "prior": [catalog.router, samples.router, batches.router, trainings.router, robot_router],
     "trainer": [trainer_router],
     "gateway": [policies, control, status],
 }
