@@ -9,9 +9,20 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from protos.jobs import JobStatus
 from protos.tasks import TASK_NAMES
 
-__all__ = ["CurvePoint", "TrainCurve", "TrainJobRequest", "TrainJobStatus"]
+__all__ = [
+    "DEVICE_PATTERN",
+    "CurvePoint",
+    "PhysicsBackendName",
+    "TrainCurve",
+    "TrainJobRequest",
+    "TrainJobStatus",
+]
 
 _ID = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
+PhysicsBackendName = Literal["mujoco", "mjx"]
+"""The trainer env's physics backends (``services.trainer.physics``), default first."""
+DEVICE_PATTERN = r"^(cpu|cuda(:\d+)?)$"
+"""A torch device string the trainer takes: ``cpu``, ``cuda`` or ``cuda:<index>``."""
 
 
 class TrainJobRequest(BaseModel):
@@ -48,6 +59,12 @@ class TrainJobRequest(BaseModel):
     """Evaluation episodes start this long before t_g (default: at the clip's first frame)."""
     video: bool = False
     """With an evaluation, render its first environment's episode (``GET /v1/jobs/{id}/video``)."""
+    backend: PhysicsBackendName = "mujoco"
+    """Physics backend: ``mujoco`` (MuJoCo C on CPU threads) or ``mjx`` (MuJoCo's JAX port);
+    the server refuses one it cannot run (422 naming ``backend``)."""
+    device: str = Field(default="cpu", pattern=DEVICE_PATTERN)
+    """Where torch (and ``mjx``'s physics) runs: ``cpu``, ``cuda`` or ``cuda:<index>``; the server
+    refuses a CUDA device its torch lacks (422 naming ``device``)."""
 
     @field_validator("goal_lead_s")
     @classmethod

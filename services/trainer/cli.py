@@ -28,6 +28,20 @@ def _positive(name: str, value: int) -> int:
     return value
 
 
+def _add_physics_arguments(p: argparse.ArgumentParser) -> None:
+    """``--backend`` and ``--device`` (checked by ``EnvConfig``: an error names the field)."""
+    p.add_argument(
+        "--backend",
+        default="mujoco",
+        help="physics backend: mujoco (MuJoCo C on CPU threads, default) or mjx (MuJoCo's JAX port)",
+    )
+    p.add_argument(
+        "--device",
+        default="cpu",
+        help="cpu (default), cuda or cuda:<i>: where torch (and mjx's physics) runs",
+    )
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``trainer`` command group, ``serve trainer`` and ``bench trainer``."""
     p = sub.add_parser("trainer", help="RL training of G1 skills in MuJoCo (rsl-rl PPO)")
@@ -81,6 +95,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="lead of a goal-focused start before t_g, s (default 0.7 2.5)",
     )
+    _add_physics_arguments(tr)
     tr.set_defaults(func=_train)
 
     ev = tsub.add_parser("eval", help="success ratio + control error over randomised envs (JSON + table)")
@@ -98,6 +113,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="start each episode this many seconds before the clip's t_g (default: at its first frame)",
     )
     ev.add_argument("--video", type=Path, default=None, help="render env 0's episode into this .gif")
+    _add_physics_arguments(ev)
     ev.set_defaults(func=_eval)
 
     wk = tsub.add_parser("worker", help="run training jobs from the train stream until stopped")
@@ -106,12 +122,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     bench = subgroup(sub, "bench", "side-by-side benchmarks against named references")
     bp = bench.add_parser("trainer", help="our env vs raw mj_step (N=1,64,512 x 1,2 threads), PPO iteration")
-    bp.add_argument("--envs", type=int, nargs="+", default=[1, 64, 512])
+    bp.add_argument(
+        "--envs", type=int, nargs="+", default=None, help="env counts (default 1 64 512; with mjx: 64)"
+    )
     bp.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     bp.add_argument("--seconds", type=float, default=2.0, help="measuring time per configuration")
     bp.add_argument(
         "--references", type=Path, default=None, help="reference clips (default: the demo G1 clip)"
     )
+    _add_physics_arguments(bp)
     bp.set_defaults(func=_bench)
 
     serve = subgroup(sub, "serve", "run a service's HTTP API")
@@ -154,7 +173,13 @@ def _train(args: argparse.Namespace) -> int:
     from services.trainer.train import ActorCriticConfig, Progress, RunnerConfig, train
 
     torch.set_num_threads(1)
-    env_cfg = EnvConfig(threads=_positive("threads", args.threads), mode=args.mode, **_goal_sampling(args))
+    env_cfg = EnvConfig(
+        threads=_positive("threads", args.threads),
+        mode=args.mode,
+        backend=args.backend,
+        device=args.device,
+        **_goal_sampling(args),
+    )
     model = ActorCriticConfig()
     if args.init_noise_std is not None:
         if not args.init_noise_std > 0:
@@ -215,7 +240,7 @@ def _eval(args: argparse.Namespace) -> int:
     from services.trainer.evaluate import evaluate_policy, format_table
 
     torch.set_num_threads(1)
-    cfg = EnvConfig(threads=_positive("threads", args.threads))
+    cfg = EnvConfig(threads=_positive("threads", args.threads), backend=args.backend, device=args.device)
     if args.video is not None and args.video.suffix.lower() != ".gif":
         raise InvalidInput("video", f"{args.video.name}: only .gif is supported")
     result = evaluate_policy(
@@ -237,9 +262,17 @@ def _worker(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from services.trainer.bench import bench_trainer
+    from services.trainer.bench import bench_backend, bench_trainer
+    from services.trainer.physics import check_backend
 
-    bench_trainer(args.envs, args.threads, args.seconds, args.references)
+    check_backend(args.backend, args.device)
+    for n in args.envs or []:
+        _positive("envs", n)
+    if args.backend == "mujoco" and args.device == "cpu":
+        bench_trainer(args.envs or [1, 64, 512], args.threads, args.seconds, args.references)
+    else:
+        threads = _positive("threads", args.threads[-1])
+        bench_backend(args.backend, args.device, args.envs or [64], threads, args.seconds, args.references)
     return 0
 
 

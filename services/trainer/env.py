@@ -28,14 +28,12 @@ policy step (per-second weights, as mjlab), not clamped.
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass, replace
 from typing import Literal
 
 import mujoco
 import numpy as np
 import torch
-from mujoco import rollout
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
@@ -47,15 +45,19 @@ from protos.reference_motion import ReferenceMotion, ReferenceWindow, offsets_in
 from protos.rotations import quat_mul_np, quat_to_mat_np
 from services.common.g1_scene import PHYSICS_DT, scale_friction, set_box
 from services.trainer.mdp.view import StepView
+from services.trainer.physics import CONTROL_SPEC, STATE_SPEC, BackendName, PhysicsBackend, make_backend
 from services.trainer.references import AdaptivePhaseSampler, ReferenceBank
 from services.trainer.scene import build_scene_model
 from services.trainer.tasks.base import TaskConfig
 
-__all__ = ["EnvConfig", "G1TrackingEnv", "PolicyMode", "policy_observation_terms"]
-
-_S = mujoco.mjtState
-STATE_SPEC = int(_S.mjSTATE_FULLPHYSICS)
-CONTROL_SPEC = int(_S.mjSTATE_CTRL | _S.mjSTATE_EQ_ACTIVE | _S.mjSTATE_MOCAP_POS | _S.mjSTATE_MOCAP_QUAT)
+__all__ = [
+    "CONTROL_SPEC",
+    "STATE_SPEC",
+    "EnvConfig",
+    "G1TrackingEnv",
+    "PolicyMode",
+    "policy_observation_terms",
+]
 
 
 PolicyMode = Literal["autonomous", "tracking"]
@@ -107,7 +109,13 @@ class EnvConfig:
     soft_limit_factor: float = 0.95
     """Joint-limit cost starts at this fraction of the range."""
     threads: int = 1
-    """Rollout threads (0/1: the calling thread)."""
+    """Rollout threads of the ``mujoco`` backend (0/1: the calling thread)."""
+    backend: BackendName = "mujoco"
+    """Physics backend (``services.trainer.physics``): ``mujoco`` (MuJoCo C, CPU threads, the
+    default) or ``mjx`` (MuJoCo's JAX port, float32, on ``device``)."""
+    device: str = "cpu"
+    """Where the env's torch outputs (and PPO) live, and where ``mjx`` runs: ``cpu``, ``cuda``,
+    ``cuda:i``."""
     randomize: bool = True
     """Domain randomisation on (off for deterministic tests and evaluation without DR)."""
     adaptive_sampling: bool = True
@@ -121,16 +129,20 @@ class EnvConfig:
     """Range of the lead before t_g of a goal-focused start, s (uniform)."""
 
     def __post_init__(self) -> None:
-        """Reject settings that cannot be sampled.
+        """Reject settings that cannot be sampled or run.
 
         Raises:
-            InvalidInput: ``goal_focus`` outside [0, 1] or ``goal_lead_s`` not 0 < lo ≤ hi.
+            InvalidInput: ``goal_focus`` outside [0, 1], ``goal_lead_s`` not 0 < lo ≤ hi, or a
+                ``backend``/``device`` this installation cannot run (``physics.check_backend``).
         """
         if not 0.0 <= self.goal_focus <= 1.0:
             raise InvalidInput("goal_focus", f"must be in [0, 1], got {self.goal_focus}")
         lo, hi = self.goal_lead_s
         if not 0.0 < lo <= hi:
             raise InvalidInput("goal_lead_s", f"must be 0 < lo <= hi, got ({lo}, {hi})")
+        from services.trainer.physics import check_backend
+
+        check_backend(self.backend, self.device)
 
     def action_scales(self) -> np.ndarray:
         """(27,) rad per unit action of the action joints."""
@@ -162,24 +174,23 @@ class G1TrackingEnv(VecEnv):
         cfg: EnvConfig | None = None,
         seed: int = 0,
     ) -> None:
-        """Build the model copies, the thread pool and reset every env."""
+        """Build the physics backend (model copies per env) and reset every env."""
         self.task, self.bank, self.num_envs = task, bank, int(num_envs)
         self.env_cfg = cfg or EnvConfig()
         self.cfg = {"task": task.name, "num_envs": num_envs}
-        self.device = "cpu"
+        self.device = self.env_cfg.device
         self.rng = np.random.default_rng(seed)
         self.scene = build_scene_model(task.objects(), self.env_cfg.physics_dt)
         base = self.scene.model
-        self.models = [copy.copy(base) for _ in range(self.num_envs)]
+        ec = self.env_cfg
+        self.physics: PhysicsBackend = make_backend(ec.backend, base, self.num_envs, ec.device, ec.threads)
+        """The physics of every env (``EnvConfig.backend``): owns the per-env model copies."""
         self._base_mass = base.body_mass.copy()
         self._base_ipos = base.body_ipos.copy()
         self._mass_bodies = [
             mujoco.mj_name2id(base, mujoco.mjtObj.mjOBJ_BODY, b) for b in ("pelvis", "torso_link")
         ]
         self._torso = self._mass_bodies[1]
-        nthread = max(0, self.env_cfg.threads if self.env_cfg.threads > 1 else 0)
-        self.pool = rollout.Rollout(nthread=nthread)
-        self.datas = [mujoco.MjData(base) for _ in range(max(1, nthread))]
         self._scratch = mujoco.MjData(base)
         self.nq, self.nv, self.nu = base.nq, base.nv, base.nu
         self.nstate = mujoco.mj_stateSize(base, STATE_SPEC)
@@ -234,9 +245,6 @@ class G1TrackingEnv(VecEnv):
         n = self.num_envs
         self.state = np.zeros((n, self.nstate))
         self.control = np.zeros((n, self.ncontrol))
-        self._control_steps = np.zeros((n, self.env_cfg.decimation, self.ncontrol))
-        self._state_out = np.zeros((n, self.env_cfg.decimation, self.nstate))
-        self._sensor_out = np.zeros((n, self.env_cfg.decimation, base.nsensordata))
         self.sensors = np.zeros((n, base.nsensordata))
         self.clip = np.zeros(n, dtype=np.int64)
         self.frame = np.zeros(n, dtype=np.int64)
@@ -298,20 +306,9 @@ class G1TrackingEnv(VecEnv):
         self.hand_state += alpha * ((a[:, len(self.action_idx) :] > 0.0) - self.hand_state)
         self._update_attachments()
         self.control[:, self.scene.actuator] = target
-        self._control_steps[:] = self.control[:, None, :]
-        self.pool.rollout(
-            self.models,
-            self.datas,
-            self.state,
-            self._control_steps,
-            control_spec=CONTROL_SPEC,
-            nstep=cfg.decimation,
-            state=self._state_out,
-            sensordata=self._sensor_out,
-            skip_checks=True,
-        )
-        self.state[:] = self._state_out[:, -1]
-        self.sensors[:] = self._sensor_out[:, -1]
+        state, sensors = self.physics.step(self.state, self.control, cfg.decimation)
+        self.state[:] = state
+        self.sensors[:] = sensors
         self._last_target = target
         self.frame += 1
         self.episode_length_buf += 1
@@ -334,6 +331,9 @@ class G1TrackingEnv(VecEnv):
             self._reset(ids)
         self._push()
         self._obs = self._observe()
+        if self.device != "cpu":
+            extras["time_outs"] = extras["time_outs"].to(self.device)
+            return self._obs, reward.float().to(self.device), torch.from_numpy(done).to(self.device), extras
         return self._obs, reward.float(), torch.from_numpy(done), extras
 
     # ------------------------------------------------------------------ state views
@@ -564,6 +564,7 @@ class G1TrackingEnv(VecEnv):
         state[:, self._qpos0 : self._qpos0 + self.nq] = qpos
         state[:, self._qvel0 : self._qvel0 + self.nv] = qvel
         self.state[ids] = state
+        self.physics.sync_models(ids)
         self.sensors[ids] = 0.0
         self.sensors[np.ix_(ids, self.scene.key_pos.reshape(-1))] = b.key_pos[idx].reshape(k, -1)
         self.hand_state[ids] = b.hand_state[idx]
@@ -650,6 +651,7 @@ class G1TrackingEnv(VecEnv):
         m.eq_data[eq, 10] = 1.0
         self.control[i, self._eq0 + eq] = 1.0
         self.attached[i, hand] = eq
+        self.physics.sync_models(np.array([i]))
 
     # ------------------------------------------------------------------ observations
 
@@ -698,8 +700,14 @@ class G1TrackingEnv(VecEnv):
         return TensorDict(
             {"policy": torch.from_numpy(policy), "critic": torch.from_numpy(critic.astype(np.float32))},
             batch_size=[self.num_envs],
+            device=None if self.device == "cpu" else self.device,
         )
 
+    @property
+    def models(self) -> list[mujoco.MjModel]:
+        """One ``MjModel`` copy per env (domain randomisation edits them; the backend's)."""
+        return self.physics.models
+
     def close(self) -> None:
-        """Stop the rollout thread pool."""
-        self.pool.close()
+        """Release the physics backend (threads, device memory)."""
+        self.physics.close()

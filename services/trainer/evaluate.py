@@ -101,8 +101,8 @@ def evaluate_policy(
         raise InvalidInput(
             "start_lead_s", f"needs a task with an interaction time and a value > 0 ({task.name})"
         )
-    module = torch.jit.load(str(policy_dir / meta.policy_file), map_location="cpu").eval()
     cfg = replace(env_cfg or EnvConfig(), adaptive_sampling=False, randomize=True, mode=mode)
+    module = torch.jit.load(str(policy_dir / meta.policy_file), map_location=cfg.device).eval()
     if start_lead_s is not None:
         cfg = replace(cfg, adaptive_sampling=True, goal_focus=1.0, goal_lead_s=(start_lead_s, start_lead_s))
     env = G1TrackingEnv(task, bank, num_envs, cfg, seed=seed)

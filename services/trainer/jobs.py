@@ -58,8 +58,12 @@ class TrainJobs:
         """Queue a job (idempotent on ``job_id``).
 
         Raises:
-            InvalidInput: ``references`` outside the data roots or missing.
+            InvalidInput: ``references`` outside the data roots or missing; a ``backend`` or
+                ``device`` this server cannot run (``physics.check_backend``).
         """
+        from services.trainer.physics import check_backend
+
+        check_backend(request.backend, request.device)
         payload: dict[str, Any] = request.model_dump(exclude={"job_id"})
         if request.references is not None:
             path = resolve_data_path(self.settings, request.references, "references")

@@ -173,7 +173,7 @@ def train(
         run_dir: Run directory (checkpoints, TensorBoard, progress.jsonl); resumed if it has a checkpoint.
         iterations: Total iterations of the run (> 0); a resumed run does only the rest.
         num_envs: Parallel environments (> 0).
-        env_cfg: Simulation settings.
+        env_cfg: Simulation settings (its ``device`` is the runner's too).
         runner_cfg: PPO / runner settings.
         on_progress: Called after every iteration; may raise :class:`TrainCancelled`.
         time_limit_s: Wall-clock budget of this call, s: after the iteration that exceeds it the
@@ -192,11 +192,11 @@ def train(
     torch.manual_seed(runner_cfg.seed)
     run_dir.mkdir(parents=True, exist_ok=True)
     env = G1TrackingEnv(task, bank, num_envs, env_cfg, seed=runner_cfg.seed)
-    runner = OnPolicyRunner(env, runner_cfg.to_rsl_rl(), log_dir=str(run_dir), device="cpu")
+    runner = OnPolicyRunner(env, runner_cfg.to_rsl_rl(), log_dir=str(run_dir), device=env.device)
     resumed_steps = 0
     ckpt = latest_checkpoint(run_dir)
     if ckpt is not None:
-        saved = torch.load(ckpt, weights_only=True, map_location="cpu")
+        saved = torch.load(ckpt, weights_only=True, map_location=env.device)
         runner.alg.load(saved, None, strict=True)
         runner.current_learning_iteration = int(saved["iter"]) + 1
         kept = progress_log(run_dir).keep_until(runner.current_learning_iteration - 1)

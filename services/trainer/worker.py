@@ -69,7 +69,13 @@ class TrainHandler:
             goal["goal_focus"] = float(p["goal_focus"])
         if p.get("goal_lead_s") is not None:
             goal["goal_lead_s"] = (float(p["goal_lead_s"][0]), float(p["goal_lead_s"][1]))
-        env_cfg = EnvConfig(threads=self.threads, mode=p.get("mode", "autonomous"), **goal)
+        env_cfg = EnvConfig(
+            threads=self.threads,
+            mode=p.get("mode", "autonomous"),
+            backend=p.get("backend", "mujoco"),
+            device=str(p.get("device", "cpu")),
+            **goal,
+        )
         runner_cfg = RunnerConfig(
             num_steps_per_env=s.steps_per_env, save_interval=s.save_interval, seed=int(p.get("seed", 0))
         )

@@ -50,6 +50,8 @@ def test_train_then_eval(reference_dir: Path, tmp_path: Path, capsys: pytest.Cap
         (["--task", "juggle"], "task"),
         (["--task", "punch", "--iterations", "0"], "iterations"),
         (["--task", "punch", "--num-envs", "0"], "num_envs"),
+        (["--task", "punch", "--backend", "bullet"], "backend"),
+        (["--task", "punch", "--device", "tpu"], "device"),
     ],
 )
 def test_bad_input_exits_2_naming_the_field(

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import torch
 from fastapi.testclient import TestClient
 
 from protos.embodiment import g1
@@ -105,6 +106,8 @@ def wait_for(what: str, predicate: Any, logs: list[Path]) -> Any:
         ({"task": "punch", "references": "refs", "goal_lead_s": [2.0, 1.0]}, "body.goal_lead_s"),
         ({"task": "punch", "references": "refs", "eval_envs": -1}, "body.eval_envs"),
         ({"task": "punch", "references": "refs", "mode": "dance"}, "body.mode"),
+        ({"task": "punch", "references": "refs", "backend": "bullet"}, "body.backend"),
+        ({"task": "punch", "references": "refs", "device": "tpu"}, "body.device"),
         ({"task": "none", "references": "refs", "eval_envs": 2, "eval_start_lead_s": 1.0}, "body"),
     ],
 )
@@ -112,6 +115,13 @@ def test_bad_requests_get_4xx_naming_the_field(client: TestClient, body: dict[st
     resp = client.post("/v1/jobs", json=body)
     assert resp.status_code == 422, resp.text
     assert resp.json()["error"]["field"] == field
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a torch without CUDA")
+def test_a_cuda_device_without_cuda_is_422_naming_device(client: TestClient) -> None:
+    resp = client.post("/v1/jobs", json={"task": "punch", "references": "refs", "device": "cuda:0"})
+    assert resp.status_code == 422, resp.text
+    assert resp.json()["error"]["field"] == "device" and "no CUDA" in resp.json()["error"]["message"]
 
 
 def test_unknown_jobs(client: TestClient) -> None:
