@@ -7,6 +7,13 @@ same compiled model and decimation, N ``MjData`` started from the env's states, 
 one thread, or split over a thread pool of ``threads`` workers (``mj_step`` releases the GIL).
 Both count environment (policy) steps per second. Last, the wall-clock of one PPO iteration
 (rsl-rl, 24 steps per env) at the largest configuration. The last printed line is one JSON object.
+
+With ``--backend mjx`` (:func:`bench_backend`) it compares the physics backends instead: for every N,
+the MuJoCo env (one thread per ``--threads`` entry's last) and the MJX env on ``--device``, both
+full envs stepped with the same random policy, their env steps/s, MJX's first-step (compilation)
+time, and the parity figure: both envs built with the same seed and randomisation, stepped with
+the same actions for :data:`PARITY_STEPS` policy steps, the largest |Δqpos|, |Δqvel| and
+|Δreward| over them, and whether every done flag agreed.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ import os
 import platform
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 import mujoco
@@ -25,12 +33,16 @@ import torch
 
 from protos.policy import CONTROL_HZ
 from services.trainer.env import STATE_SPEC, EnvConfig, G1TrackingEnv
+from services.trainer.physics import BackendName
 from services.trainer.references import ReferenceBank, load_trajectories
 from services.trainer.tasks import make_task
 
-__all__ = ["bench_trainer"]
+__all__ = ["PARITY_STEPS", "bench_backend", "bench_trainer"]
 
 logger = logging.getLogger(__name__)
+
+PARITY_STEPS = 50
+"""Policy steps of the bench's parity figure (issue 18: ≥ 50, as the parity test)."""
 
 
 def _default_references() -> Path:
@@ -126,5 +138,85 @@ def bench_trainer(
             }
             last["ratio"] = round(ours / raw, 3)
     last["ppo_iter_s"] = round(_ppo_iteration_s(bank, int(last["envs"]), int(last["threads"])), 3)  # type: ignore[call-overload]
+    print(json.dumps(last))
+    return last
+
+
+def _parity(bank: ReferenceBank, backend: BackendName, device: str, steps: int) -> dict[str, object]:
+    """Step a MuJoCo env and a ``backend`` env (2 worlds, same seed) with the same actions."""
+    cfg = EnvConfig(randomize=True, adaptive_sampling=False)
+    ref = G1TrackingEnv(make_task("punch"), bank, 2, cfg, seed=1)
+    other = G1TrackingEnv(make_task("punch"), bank, 2, replace(cfg, backend=backend, device=device), seed=1)
+    g = torch.Generator().manual_seed(0)
+    dq = dv = dr = 0.0
+    agree = True
+    nq = ref.nq
+    try:
+        for _ in range(steps):
+            a = torch.randn(2, ref.num_actions, generator=g) * 0.3
+            _, r0, d0, _ = ref.step(a)
+            _, r1, d1, _ = other.step(a)
+            diff = np.abs(ref.state - other.state)
+            dq = max(dq, float(diff[:, 1 : 1 + nq].max()))
+            dv = max(dv, float(diff[:, 1 + nq :].max()))
+            dr = max(dr, float((r0 - r1.cpu()).abs().max()))
+            agree &= bool(torch.equal(d0, d1.cpu()))
+    finally:
+        ref.close()
+        other.close()
+    return {
+        "parity_steps": steps,
+        "parity_qpos_max": dq,
+        "parity_qvel_max": dv,
+        "parity_reward_max": dr,
+        "parity_dones_agree": agree,
+    }
+
+
+def bench_backend(
+    backend: BackendName,
+    device: str,
+    envs: list[int],
+    threads: int = 1,
+    seconds: float = 2.0,
+    references: Path | None = None,
+) -> dict[str, object]:
+    """Env steps/s of the MuJoCo backend and ``backend`` at every N, and the parity figure.
+
+    Prints one line per N and a final JSON line (the last N's figures and the parity); returns it.
+    """
+    torch.set_num_threads(1)
+    bank = ReferenceBank.from_trajectories(load_trajectories(references or _default_references()), CONTROL_HZ)
+    rng = np.random.default_rng(0)
+    cpu = platform.processor() or platform.machine()
+    print(f"machine: {cpu}, {os.cpu_count()} CPUs, mujoco {mujoco.__version__}, {backend} on {device}")
+    print(f"{'envs':>6} {'mujoco steps/s':>15} {backend + ' steps/s':>13} {'ratio':>6} {'first step s':>12}")
+    last: dict[str, object] = {}
+    for n in envs:
+        env = G1TrackingEnv(make_task("punch"), bank, n, EnvConfig(threads=threads), seed=0)
+        try:
+            ours = _ours(env, seconds, rng)
+        finally:
+            env.close()
+        env = G1TrackingEnv(make_task("punch"), bank, n, EnvConfig(backend=backend, device=device), seed=0)
+        try:
+            start = time.perf_counter()
+            env.step(torch.zeros(n, env.num_actions))  # compilation (or the persistent cache)
+            first = time.perf_counter() - start
+            other = _ours(env, seconds, rng)
+        finally:
+            env.close()
+        print(f"{n:>6} {ours:>15.0f} {other:>13.0f} {other / ours:>6.2f} {first:>12.1f}")
+        last = {
+            "backend": backend,
+            "device": device,
+            "envs": n,
+            "mujoco_threads": threads,
+            "mujoco_steps_per_s": round(ours, 1),
+            f"{backend}_steps_per_s": round(other, 1),
+            "ratio": round(other / ours, 3),
+            "first_step_s": round(first, 1),
+        }
+    last |= _parity(bank, backend, device, PARITY_STEPS)
     print(json.dumps(last))
     return last
