@@ -19,7 +19,7 @@ __all__ = [
 ]
 
 _ID = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
-PhysicsBackendName = Literal["mujoco", "mjx"]
+PhysicsBackendName = Literal["mujoco", "mjx", "warp"]
 """The trainer env's physics backends (``services.trainer.physics``), default first."""
 DEVICE_PATTERN = r"^(cpu|cuda(:\d+)?)$"
 """A torch device string the trainer takes: ``cpu``, ``cuda`` or ``cuda:<index>``."""
@@ -60,8 +60,8 @@ class TrainJobRequest(BaseModel):
     video: bool = False
     """With an evaluation, render its first environment's episode (``GET /v1/jobs/{id}/video``)."""
     backend: PhysicsBackendName = "mujoco"
-    """Physics backend: ``mujoco`` (MuJoCo C on CPU threads) or ``mjx`` (MuJoCo's JAX port);
-    the server refuses one it cannot run (422 naming ``backend``)."""
+    """Physics backend: ``mujoco`` (MuJoCo C on CPU threads), ``mjx`` (MuJoCo's JAX port) or
+    ``warp`` (MuJoCo Warp); the server refuses one it cannot run (422 naming ``backend``)."""
     device: str = Field(default="cpu", pattern=DEVICE_PATTERN)
     """Where torch (and ``mjx``'s physics) runs: ``cpu``, ``cuda`` or ``cuda:<index>``; the server
     refuses a CUDA device its torch lacks (422 naming ``device``)."""

@@ -8,12 +8,12 @@ one thread, or split over a thread pool of ``threads`` workers (``mj_step`` rele
 Both count environment (policy) steps per second. Last, the wall-clock of one PPO iteration
 (rsl-rl, 24 steps per env) at the largest configuration. The last printed line is one JSON object.
 
-With ``--backend mjx`` (:func:`bench_backend`) it compares the physics backends instead: for every N,
-the MuJoCo env (one thread per ``--threads`` entry's last) and the MJX env on ``--device``, both
-full envs stepped with the same random policy, their env steps/s, MJX's first-step (compilation)
-time, and the parity figure: both envs built with the same seed and randomisation, stepped with
-the same actions for :data:`PARITY_STEPS` policy steps, the largest |Δqpos|, |Δqvel| and
-|Δreward| over them, and whether every done flag agreed.
+With ``--backend mjx`` or ``warp`` (:func:`bench_backend`) it compares physics backends
+instead: for every N, the MuJoCo env (on the last ``--threads`` entry's threads) and the other
+backend's env on ``--device``, both full envs stepped with the same random policy: their env
+steps/s, the other's first-step (compilation) time, and the parity figure: both envs built with
+the same seed and randomisation, stepped with the same actions for :data:`PARITY_STEPS` policy
+steps, the largest |Δqpos|, |Δqvel| and |Δreward| over them, and whether every done flag agreed.
 """
 
 from __future__ import annotations

@@ -33,12 +33,13 @@ def _add_physics_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--backend",
         default="mujoco",
-        help="physics backend: mujoco (MuJoCo C on CPU threads, default) or mjx (MuJoCo's JAX port)",
+        help="physics backend: mujoco (MuJoCo C on CPU threads, default), mjx (MuJoCo's JAX port) "
+        "or warp (MuJoCo Warp)",
     )
     p.add_argument(
         "--device",
         default="cpu",
-        help="cpu (default), cuda or cuda:<i>: where torch (and mjx's physics) runs",
+        help="cpu (default), cuda or cuda:<i>: where torch (and mjx's or warp's physics) runs",
     )
 
 
@@ -123,7 +124,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     bench = subgroup(sub, "bench", "side-by-side benchmarks against named references")
     bp = bench.add_parser("trainer", help="our env vs raw mj_step (N=1,64,512 x 1,2 threads), PPO iteration")
     bp.add_argument(
-        "--envs", type=int, nargs="+", default=None, help="env counts (default 1 64 512; with mjx: 64)"
+        "--envs", type=int, nargs="+", default=None, help="env counts (default 1 64 512; with mjx/warp: 64)"
     )
     bp.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     bp.add_argument("--seconds", type=float, default=2.0, help="measuring time per configuration")

@@ -112,9 +112,9 @@ class EnvConfig:
     """Rollout threads of the ``mujoco`` backend (0/1: the calling thread)."""
     backend: BackendName = "mujoco"
     """Physics backend (``services.trainer.physics``): ``mujoco`` (MuJoCo C, CPU threads, the
-    default) or ``mjx`` (MuJoCo's JAX port, float32, on ``device``)."""
+    default), ``mjx`` (MuJoCo's JAX port) or ``warp`` (MuJoCo Warp), both float32 on ``device``."""
     device: str = "cpu"
-    """Where the env's torch outputs (and PPO) live, and where ``mjx`` runs: ``cpu``, ``cuda``,
+    """Where the env's torch outputs (and PPO) live, and where ``mjx``/``warp`` run: ``cpu``, ``cuda``,
     ``cuda:i``."""
     randomize: bool = True
     """Domain randomisation on (off for deterministic tests and evaluation without DR)."""

@@ -1,4 +1,4 @@
-"""The physics backends: MJX on the CPU device steps the env as MuJoCo C does, within float32.
+"""The physics backends: MJX and MuJoCo Warp on the CPU step the env as MuJoCo C does, within float32.
 
 Measured here (punch, 2 worlds with domain randomisation, the same seed, the same random actions
 of std 0.3, 50 policy steps = 200 physics steps, two terminations on the way; the test prints its
@@ -13,7 +13,7 @@ vector units); done and time-out flags must agree exactly at every step, rewards
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,35 +23,54 @@ import torch
 from protos.errors import InvalidInput
 from services.cli import main
 from services.trainer.env import EnvConfig, G1TrackingEnv
-from services.trainer.physics import RANDOMIZED_FIELDS, check_backend
+from services.trainer.physics import RANDOMIZED_FIELDS, BackendName, check_backend
 from services.trainer.references import ReferenceBank
 from services.trainer.tasks import make_task
 
 PARITY_STEPS = 50
 """Policy steps compared (issue 18: ≥ 50)."""
-ROOT_POS_TOL_M = 3e-2
-"""Largest root position difference, m (measured 8.9e-3)."""
-JOINT_POS_TOL_RAD = 0.15
-"""Largest joint position difference, rad (measured 4.9e-2)."""
-JOINT_POS_RMS_TOL_RAD = 3e-2
-"""Largest RMS over joints of the joint position difference, rad (measured 9.0e-3)."""
-JOINT_VEL_RMS_MEAN_TOL = 0.6
-"""Mean over the steps of the RMS over joints of the joint velocity difference, rad/s (measured
-0.21; single steps reach 0.86 rad/s RMS at foot impacts)."""
-REWARD_TOL = 3e-2
-"""Largest per-step reward difference (measured 8.8e-3; rewards are ~0.02–0.09 per step and −4 at
-a termination)."""
 
 
-def _pair(bank: ReferenceBank) -> list[G1TrackingEnv]:
+@dataclass(frozen=True)
+class Tolerance:
+    """How far a float32 backend may be from MuJoCo C over :data:`PARITY_STEPS` steps."""
+
+    root_pos_m: float
+    """Largest root position difference, m."""
+    joint_pos_rad: float
+    """Largest joint position difference, rad."""
+    joint_pos_rms_rad: float
+    """Largest RMS over joints of the joint position difference, rad."""
+    joint_vel_rms_mean: float
+    """Mean over the steps of the RMS over joints of the joint velocity difference, rad/s."""
+    reward: float
+    """Largest per-step reward difference (rewards are ~0.02–0.09 per step, −4 at a termination)."""
+
+
+TOLERANCES = {
+    # measured: root 8.9e-3 m, joints 4.9e-2 rad (RMS 9.0e-3), velocity RMS 0.21 rad/s on average
+    # (0.86 at the worst step, a foot impact), rewards 8.8e-3
+    "mjx": Tolerance(
+        root_pos_m=3e-2, joint_pos_rad=0.15, joint_pos_rms_rad=3e-2, joint_vel_rms_mean=0.6, reward=3e-2
+    ),
+    # measured: root 6.0e-3 m, joints 3.5e-2 rad (RMS 8.0e-3), velocity RMS 0.19 rad/s on average
+    # (0.71 at the worst step), rewards 7.3e-3
+    "warp": Tolerance(
+        root_pos_m=2e-2, joint_pos_rad=0.1, joint_pos_rms_rad=2.5e-2, joint_vel_rms_mean=0.6, reward=2.5e-2
+    ),
+}
+"""Per backend: about three times the figures measured here (a float32 result may differ with the
+CPU's vector units)."""
+
+
+@pytest.mark.parametrize("backend", ["mjx", "warp"])
+def test_a_gpu_backend_on_cpu_steps_like_mujoco(bank: ReferenceBank, backend: BackendName) -> None:
     cfg = EnvConfig(randomize=True, adaptive_sampling=False)
-    return [
-        G1TrackingEnv(make_task("punch"), bank, 2, replace(cfg, backend=b), seed=1) for b in ("mujoco", "mjx")
-    ]
-
-
-def test_mjx_on_cpu_steps_like_mujoco(bank: ReferenceBank) -> None:
-    ref, mjx = _pair(bank)
+    ref, other = (
+        G1TrackingEnv(make_task("punch"), bank, 2, replace(cfg, backend=b), seed=1)
+        for b in ("mujoco", backend)
+    )
+    tol = TOLERANCES[backend]
     try:
         # domain randomisation gave the two worlds different models: the batched fields are used
         assert not np.array_equal(ref.models[0].geom_friction, ref.models[1].geom_friction)
@@ -61,10 +80,10 @@ def test_mjx_on_cpu_steps_like_mujoco(bank: ReferenceBank) -> None:
         for _ in range(PARITY_STEPS):
             action = torch.randn(2, ref.num_actions, generator=g) * 0.3
             _, r0, d0, x0 = ref.step(action)
-            _, r1, d1, x1 = mjx.step(action)
+            _, r1, d1, x1 = other.step(action)
             assert torch.equal(d0, d1) and torch.equal(x0["time_outs"], x1["time_outs"])
             dones += int(d0.sum())
-            diff = ref.state - mjx.state
+            diff = ref.state - other.state
             root.append(np.abs(diff[:, 1:4]).max())
             joint.append(np.abs(diff[:, q]).max())
             joint_rms.append(np.sqrt((diff[:, q] ** 2).mean()))
@@ -79,20 +98,20 @@ def test_mjx_on_cpu_steps_like_mujoco(bank: ReferenceBank) -> None:
             "reward_max": max(reward),
             "dones": dones,
         }
-        print("parity", json.dumps({k: float(f"{v:.3g}") for k, v in figures.items()}))
+        print("parity", backend, json.dumps({k: float(f"{v:.3g}") for k, v in figures.items()}))
         assert dones > 0  # the comparison crossed resets: both backends terminated the same worlds
-        assert figures["root_pos_max_m"] < ROOT_POS_TOL_M
-        assert figures["joint_pos_max_rad"] < JOINT_POS_TOL_RAD
-        assert figures["joint_pos_rms_max_rad"] < JOINT_POS_RMS_TOL_RAD
-        assert figures["joint_vel_rms_mean"] < JOINT_VEL_RMS_MEAN_TOL
-        assert figures["reward_max"] < REWARD_TOL
+        assert figures["root_pos_max_m"] < tol.root_pos_m
+        assert figures["joint_pos_max_rad"] < tol.joint_pos_rad
+        assert figures["joint_pos_rms_max_rad"] < tol.joint_pos_rms_rad
+        assert figures["joint_vel_rms_mean"] < tol.joint_vel_rms_mean
+        assert figures["reward_max"] < tol.reward
     finally:
         ref.close()
-        mjx.close()
+        other.close()
 
 
 def test_randomisation_changes_only_the_batched_fields(bank: ReferenceBank) -> None:
-    """Every model field the env edits per world is one MJX holds per world."""
+    """Every model field the env edits per world is one the GPU backends hold per world."""
     for name in ("pick", "drawer_open"):
         env = G1TrackingEnv(make_task(name), bank, 4, EnvConfig(), seed=2)
         try:
@@ -116,6 +135,7 @@ def test_randomisation_changes_only_the_batched_fields(bank: ReferenceBank) -> N
 def test_unrunnable_backends_and_devices_are_refused() -> None:
     check_backend("mujoco", "cpu")
     check_backend("mjx", "cpu")
+    check_backend("warp", "cpu")
     for backend, device, field in [
         ("bullet", "cpu", "backend"),
         ("mjx", "gpu", "device"),
@@ -128,41 +148,37 @@ def test_unrunnable_backends_and_devices_are_refused() -> None:
         EnvConfig(backend="bullet")  # type: ignore[arg-type]
     assert info.value.field == "backend"
     if not torch.cuda.is_available():
-        for backend in ("mujoco", "mjx"):
+        for backend in ("mujoco", "mjx", "warp"):
             with pytest.raises(InvalidInput, match="no CUDA") as info:
                 check_backend(backend, "cuda:0")
             assert info.value.field == "device"
 
 
-def test_train_with_mjx_on_cpu(
-    reference_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+@pytest.mark.parametrize("backend", ["mjx", "warp"])
+def test_train_with_a_gpu_backend_on_cpu(
+    reference_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], backend: str
 ) -> None:
     run = tmp_path / "run"
     args = ["trainer", "train", "--task", "punch", "--references", str(reference_dir), "--iterations", "1"]
-    args += [
-        "--num-envs",
-        "2",
-        "--steps-per-env",
-        "4",
-        "--backend",
-        "mjx",
-        "--device",
-        "cpu",
-        "--out",
-        str(run),
-    ]
-    assert main(args) == 0
+    args += ["--num-envs", "2", "--steps-per-env", "4", "--backend", backend, "--device", "cpu"]
+    assert main([*args, "--out", str(run)]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert Path(out["policy"]["onnx"]).is_file() and any(run.glob("model_*.pt"))
     progress = [json.loads(line) for line in (run / "progress.jsonl").read_text().splitlines()]
     assert progress[-1]["env_steps"] == 2 * 4 and np.isfinite(progress[-1]["mean_reward"])
 
 
-def test_the_mjx_model_has_every_randomised_field() -> None:
-    """A field renamed or dropped by MJX fails here rather than in the backend's constructor."""
+def test_the_gpu_models_have_the_randomised_fields() -> None:
+    """A field renamed or dropped by MJX fails here rather than in the backend's constructor; Warp
+    holds all but ``dof_M0`` (not a Warp model field), each with a per-world leading dimension."""
     from mujoco import mjx
 
     from services.trainer.scene import build_scene_model
 
     model = mjx.put_model(build_scene_model(make_task("punch").objects()).model, impl="jax")
     assert [f for f in RANDOMIZED_FIELDS if not hasattr(model, f)] == []
+    import mujoco_warp
+
+    fields = {f: t for f, t in ((f.name, f.type) for f in mujoco_warp.Model.__dataclass_fields__.values())}
+    assert [f for f in RANDOMIZED_FIELDS if f not in fields] == ["dof_M0"]
+    assert all(fields[f].shape[0] == "*" for f in RANDOMIZED_FIELDS if f in fields)

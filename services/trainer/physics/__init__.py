@@ -3,6 +3,7 @@
 - ``mujoco`` (default): MuJoCo C through ``mujoco.rollout`` on CPU threads
   (:mod:`~services.trainer.physics.mujoco_cpu`).
 - ``mjx``: MuJoCo's JAX port on a JAX device, CPU or GPU (:mod:`~services.trainer.physics.mjx`).
+- ``warp``: MuJoCo Warp on a Warp device, CPU or GPU (:mod:`~services.trainer.physics.warp`).
 
 The device names where the torch tensors the env hands out (and PPO) live, and for ``mjx`` where
 the physics runs: ``cpu``, ``cuda`` or ``cuda:i``. :func:`check_backend` refuses a combination
@@ -58,6 +59,10 @@ def check_backend(backend: str, device: str) -> None:
         from services.trainer.physics.mjx import MJX_INSTALL
 
         raise InvalidInput("backend", f"mjx: mujoco-mjx is not installed ({MJX_INSTALL})")
+    if backend == "warp" and importlib.util.find_spec("mujoco_warp") is None:
+        from services.trainer.physics.warp import WARP_INSTALL
+
+        raise InvalidInput("backend", f"warp: mujoco-warp is not installed ({WARP_INSTALL})")
     if device.startswith("cuda"):
         import torch
 
@@ -88,6 +93,10 @@ def make_backend(
         from services.trainer.physics.mjx import MjxBackend
 
         return MjxBackend(model, num_envs, device)
+    if backend == "warp":
+        from services.trainer.physics.warp import WarpBackend
+
+        return WarpBackend(model, num_envs, device)
     from services.trainer.physics.mujoco_cpu import MujocoBackend
 
     return MujocoBackend(model, num_envs, device, threads)
