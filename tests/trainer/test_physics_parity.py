@@ -48,8 +48,8 @@ class Tolerance:
 
 
 TOLERANCES = {
-    # measured: root 8.9e-3 m, joints 4.9e-2 rad (RMS 9.0e-3), velocity RMS 0.21 rad/s on average
-    # (0.86 at the worst step, a foot impact), rewards 8.8e-3
+    # measured: root 8.9e-3 m, joints 4.9e-2 rad (RMS 9.1e-3), velocity RMS 0.22 rad/s on average
+    # (0.83 at the worst step, a foot impact), rewards 8.8e-3
     "mjx": Tolerance(
         root_pos_m=3e-2, joint_pos_rad=0.15, joint_pos_rms_rad=3e-2, joint_vel_rms_mean=0.6, reward=3e-2
     ),

@@ -6,13 +6,19 @@
   and :meth:`MjxBackend.sync_models` copies the edited worlds' rows into a host mirror, uploaded
   before the next step (masked rows; one transfer per step at most).
 - **Step**: ``jax.jit(jax.vmap(...))`` over worlds of a ``jax.lax.scan`` of ``mjx.step`` over
-  the decimation loop. Every call starts each world from ``mjx.make_data`` with the given state and
-  control (zero warm start, as ``mujoco.rollout`` does), so it computes what the MuJoCo backend
-  computes, in float32 (``jax_enable_x64`` off) and with MJX's collision and solver code.
+  the decimation loop (on the CPU device ``jax.lax.map`` instead of ``vmap``, below). Every call
+  starts each world from ``mjx.make_data`` with the given state and control (zero warm start, as
+  ``mujoco.rollout`` does), so it computes what the MuJoCo backend computes, in float32
+  (``jax_enable_x64`` off) and with MJX's collision and solver code.
 - **Hand-off**: the outputs go to torch through DLPack (``torch.from_dlpack``; no copy on the
   same device: :meth:`MjxBackend.last_torch`). The env's MDP reads NumPy on the host, so
-  :meth:`MjxBackend.step` returns host arrays: on the CPU device that is a view of the same
-  buffer, on a GPU one device-to-host copy of (N, nstate + nsensordata) floats per policy step.
+  :meth:`MjxBackend.step` returns host arrays (``np.asarray``): on the CPU device a view of the
+  same buffer, on a GPU one device-to-host copy of (N, nstate + nsensordata) floats per step.
+- **Worlds on the CPU device are mapped, not vmapped** (``jax.lax.map``): on this 2-core VM a
+  64-world vmapped step deadlocked after a few steps, every thread parked (gdb: both XLA pool
+  threads inside jaxlib's batched LAPACK Cholesky of MJX's Newton solver, ``ParallelBatchMap``,
+  each waiting for sub-tasks queued behind the other; XLA flags did not help). Mapped, each
+  world's Cholesky is unbatched. A GPU (cuSOLVER) takes the vmapped batch.
 - **Compilation**: the first step of a scene compiles for tens of seconds (DESIGN.md: ≈ 18 s
   for the bare G1 scene on this CPU). Unless the user configured one, JAX's persistent
   compilation cache is pointed at ``$DREAMCTL_HOME/cache/jax`` so that a second process with the
@@ -88,8 +94,12 @@ def _default_cache(jax: Any) -> None:
 
 
 @functools.cache
-def _advance_fn() -> Any:
-    """The jitted, vmapped policy step (built once per process: its trace cache is shared)."""
+def _advance_fn(mapped: bool) -> Any:
+    """The jitted policy step of every world (built once per process: its trace cache is shared).
+
+    Args:
+        mapped: Loop over the worlds with ``jax.lax.map`` (the CPU device) instead of ``vmap``.
+    """
     jax, mjx = import_mjx()
     jnp = jax.numpy
 
@@ -115,8 +125,16 @@ def _advance_fn() -> Any:
         out = jnp.concatenate([d.time[None], d.qpos, d.qvel, d.act])
         return out, d.sensordata
 
-    batched = jax.vmap(world, in_axes=(None, 0, None, 0, 0, None))
-    return jax.jit(batched, static_argnums=5)
+    def worlds(model: Any, fields: dict, data0: Any, state: Any, control: Any, nstep: int) -> tuple:
+        if mapped:
+            return jax.lax.map(
+                lambda x: world(model, x[0], data0, x[1], x[2], nstep), (fields, state, control)
+            )
+        return jax.vmap(world, in_axes=(None, 0, None, 0, 0, None))(
+            model, fields, data0, state, control, nstep
+        )
+
+    return jax.jit(worlds, static_argnums=5)
 
 
 class MjxBackend(PhysicsBackend):
@@ -168,7 +186,7 @@ class MjxBackend(PhysicsBackend):
         """One jitted call of ``nstep`` MJX steps of every world (see :meth:`PhysicsBackend.step`)."""
         self._upload()
         put = functools.partial(self._jax.device_put, device=self._jdev)
-        out = _advance_fn()(
+        out = _advance_fn(self._jdev.platform == "cpu")(
             self._mx,
             self._fields,
             self._data0,
@@ -177,8 +195,8 @@ class MjxBackend(PhysicsBackend):
             int(nstep),
         )
         self._last = out
-        s, sensors = self.last_torch()
-        return s.cpu().numpy(), sensors.cpu().numpy()
+        # to the host for the env's NumPy MDP: a view of the buffer on the CPU device
+        return np.asarray(out[0]), np.asarray(out[1])
 
     def last_torch(self) -> tuple[Any, Any]:
         """The last step's outputs as torch tensors on the backend's device (DLPack, no copy).
