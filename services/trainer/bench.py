@@ -13,7 +13,9 @@ instead: for every N, the MuJoCo env (on the last ``--threads`` entry's threads)
 backend's env on ``--device``, both full envs stepped with the same random policy: their env
 steps/s, the other's first-step (compilation) time, and the parity figure: both envs built with
 the same seed and randomisation, stepped with the same actions for :data:`PARITY_STEPS` policy
-steps, the largest |Δqpos|, |Δqvel| and |Δreward| over them, and whether every done flag agreed.
+steps, the largest |Δqpos|, |Δqvel| and |Δreward| over them, the mean over steps of the joint
+velocities' RMS difference (the test's figure: |Δqvel| peaks at foot impacts), and whether every
+done flag agreed.
 """
 
 from __future__ import annotations
@@ -149,6 +151,7 @@ def _parity(bank: ReferenceBank, backend: BackendName, device: str, steps: int) 
     other = G1TrackingEnv(make_task("punch"), bank, 2, replace(cfg, backend=backend, device=device), seed=1)
     g = torch.Generator().manual_seed(0)
     dq = dv = dr = 0.0
+    vel_rms: list[float] = []
     agree = True
     nq = ref.nq
     try:
@@ -159,6 +162,7 @@ def _parity(bank: ReferenceBank, backend: BackendName, device: str, steps: int) 
             diff = np.abs(ref.state - other.state)
             dq = max(dq, float(diff[:, 1 : 1 + nq].max()))
             dv = max(dv, float(diff[:, 1 + nq :].max()))
+            vel_rms.append(float(np.sqrt((diff[:, 1 + nq + ref.scene.qvel_adr] ** 2).mean())))
             dr = max(dr, float((r0 - r1.cpu()).abs().max()))
             agree &= bool(torch.equal(d0, d1.cpu()))
     finally:
@@ -168,6 +172,7 @@ def _parity(bank: ReferenceBank, backend: BackendName, device: str, steps: int) 
         "parity_steps": steps,
         "parity_qpos_max": dq,
         "parity_qvel_max": dv,
+        "parity_joint_vel_rms_mean": float(np.mean(vel_rms)),
         "parity_reward_max": dr,
         "parity_dones_agree": agree,
     }

@@ -182,3 +182,16 @@ def test_the_gpu_models_have_the_randomised_fields() -> None:
     fields = {f: t for f, t in ((f.name, f.type) for f in mujoco_warp.Model.__dataclass_fields__.values())}
     assert [f for f in RANDOMIZED_FIELDS if f not in fields] == ["dof_M0"]
     assert all(fields[f].shape[0] == "*" for f in RANDOMIZED_FIELDS if f in fields)
+
+
+@pytest.mark.parametrize("backend", ["mjx", "warp"])
+def test_bench_prints_both_backends_and_the_parity(
+    backend: str, reference_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """On the test clips (those of the parity test) the bench's figure shows the same agreement."""
+    args = ["bench", "trainer", "--backend", backend, "--device", "cpu", "--envs", "2", "--threads", "1"]
+    assert main([*args, "--seconds", "0.2", "--references", str(reference_dir)]) == 0
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert line["backend"] == backend and line["envs"] == 2 and line["parity_steps"] == 50
+    assert line["mujoco_steps_per_s"] > 0 and line[f"{backend}_steps_per_s"] > 0
+    assert line["parity_dones_agree"] is True and line["parity_joint_vel_rms_mean"] < 1.0
