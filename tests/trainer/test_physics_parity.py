@@ -195,3 +195,20 @@ def test_bench_prints_both_backends_and_the_parity(
     assert line["backend"] == backend and line["envs"] == 2 and line["parity_steps"] == 50
     assert line["mujoco_steps_per_s"] > 0 and line[f"{backend}_steps_per_s"] > 0
     assert line["parity_dones_agree"] is True and line["parity_joint_vel_rms_mean"] < 1.0
+
+
+@pytest.mark.parametrize("backend", ["mjx", "warp"])
+def test_the_last_step_reaches_torch_on_the_backends_device(
+    bank: ReferenceBank, backend: BackendName
+) -> None:
+    """``last_torch`` (DLPack / ``wp.to_torch``) holds what the env read from the step."""
+    env = G1TrackingEnv(make_task("punch"), bank, 2, EnvConfig(backend=backend, randomize=False), seed=0)
+    try:
+        env.step(torch.zeros(2, env.num_actions))
+        assert (env.episode_length_buf == 1).all()  # no reset wrote over the step's state
+        state, sensors = env.physics.last_torch()  # type: ignore[attr-defined]
+        assert state.device.type == "cpu" and state.shape == env.state.shape
+        assert np.array_equal(state.numpy().astype(np.float64), env.state)
+        assert np.array_equal(sensors.numpy().astype(np.float64), env.sensors)
+    finally:
+        env.close()
