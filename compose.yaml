@@ -5,21 +5,23 @@ name: dreamctl
 
 x-dreamctl: &dreamctl
   build: { context: ., dockerfile: deploy/Dockerfile.cpu }
-  env_file: [deploy/.env]   # DREAMCTL_API_TOKEN: mutating routes need it; only /healthz is open
+  env_file: [deploy/.env]   # DREAMCTL_API_TOKEN guards mutations, DREAMCTL_API_READ_TOKEN reads (docs/api.md#authentication)
   volumes: [artifacts:/data]
   restart: unless-stopped
 
 services:
   redis:
     image: redis:7
-    command: ["redis-server", "--appendonly", "yes"]
+    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec"]
+    restart: unless-stopped  # an outage is survived by the services (503 + Retry-After), then recovered
     volumes: [redis-data:/data]
     healthcheck:
       test: ["CMD", "redis-cli", "ping"]
       interval: 5s
       retries: 10
 
-  zenoh:
+  zenoh:   # auth + ACL (deploy/zenoh-router.json5): only user gateway puts cmd/task, only robot puts
+    # state, operator puts estop/reset/start; users from deploy/zenoh-users.txt (copy the example)
     image: eclipse/zenoh:1.10.2
     command: ["-c", "/etc/zenoh/router.json5"]
     volumes:
@@ -84,7 +86,7 @@ services:
     environment: { DREAMCTL_TRAINER_PRIOR_URL: "http://prior-api:8102" }
     deploy: { replicas: 1 }
 
-  gateway:
+  gateway:   # connects to the router as DREAMCTL_GATEWAY_ZENOH_USER (deploy/.env); never --insecure
     <<: *dreamctl
     command: ["serve", "gateway", "--host", "0.0.0.0", "--port", "8040"]
     ports: ["8040:8040"]

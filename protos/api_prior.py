@@ -51,6 +51,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
+from protos.api import FiniteFloat
 from protos.embodiment import FEATURE_KEYPOINT_NAMES, JOINT_NAMES
 from protos.errors import InvalidInput
 from protos.jobs import JobStatus
@@ -65,6 +66,7 @@ __all__ = [
     "MAX_DRAWS_PER_REQUEST",
     "MAX_LENGTH_S",
     "MAX_LOSS_POINTS",
+    "MAX_POSITION_M",
     "MAX_SAMPLES_PER_REQUEST",
     "NPZ_MEDIA_TYPE",
     "PAGE_NPZ_SCHEMA",
@@ -80,6 +82,7 @@ __all__ = [
     "KeypointName",
     "ModelInfo",
     "ModelList",
+    "PageInfo",
     "PriorTrainRequest",
     "PriorTrainStatus",
     "ReturnField",
@@ -93,6 +96,8 @@ __all__ = [
     "TrajectoryArrays",
     "TrajectoryPage",
     "batch_item_trajectory",
+    "decode_page_npz",
+    "encode_page_npz",
     "num_frames_of",
 ]
 
@@ -115,24 +120,29 @@ MAX_DRAWS_PER_REQUEST = 64
 """Most samples one synchronous request may draw when it replaces rejected ones (``max_draws``)."""
 DEFAULT_SAMPLE_FILTERS: tuple[str, ...] = ("grounded", "joint_limits")
 """Filters every free sampling request runs unless ``default_filters`` is false: the robot stands
-on the floor and stays inside its joint limits (issue 15; ``services.prior.filters``)."""
+on the floor and stays inside its joint limits (issue 15; ``services.prior.filters.registry``)."""
 MAX_LOSS_POINTS = 200
 """Most ``[step, loss]`` points in a training status (the curve is subsampled to fit a report plot)."""
 
 KeypointName = Literal[FEATURE_KEYPOINT_NAMES]  # type: ignore[valid-type]
 """One of the 22 feature keypoints (``protos.embodiment.FEATURE_KEYPOINT_NAMES``)."""
 GuidanceName = Literal["fast", "omnicontrol"]
-"""Guidance presets (``services.prior.guidance.PRESETS``; a test keeps the two in step)."""
+"""Guidance presets (``services.prior.sampling.guidance.PRESETS``; a test keeps the two in step)."""
 ReturnField = Literal["trajectory", "keypoints", "features"]
 """What a sample answer carries besides its errors and verdicts."""
 TrainPresetName = Literal["demo", "paper", "tiny"]
-"""Training presets (``services.prior.train.TRAIN_PRESETS``; a test keeps the two in step)."""
+"""Training presets (``services.prior.training.loop.TRAIN_PRESETS``; a test keeps the two in step)."""
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Xyz = tuple[Finite, Finite, Finite]
+MAX_POSITION_M = 100.0
+"""Largest constraint coordinate, m, in the start frame: ten seconds (the longest clip) at a
+sprint of 10 m/s; anything farther is out of reach."""
+Finite = FiniteFloat
+Coordinate = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_POSITION_M, le=MAX_POSITION_M)]
+"""One coordinate of a constraint position, m (finite, within :data:`MAX_POSITION_M`)."""
+Xyz = tuple[Coordinate, Coordinate, Coordinate]
 Frame = Annotated[int, Field(ge=0, lt=MAX_FRAMES)]
 """A frame index of the longest clip (200 frames at 20 fps)."""
-_FROZEN = ConfigDict(frozen=True, extra="forbid")
+_FROZEN = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 _ID = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
 """Artifact and job ids (``services.common.artifacts.ARTIFACT_ID_PATTERN``)."""
 
@@ -189,7 +199,7 @@ class ConstraintSpec(BaseModel):
 class SampleRequest(BaseModel):
     """Body of ``POST /v1/samples``."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True, allow_inf_nan=False)
 
     text: str = Field(min_length=1, max_length=512)
     """Text prompt (not blank)."""
@@ -289,7 +299,7 @@ class ConstraintError(BaseModel):
 
 
 class FilterResult(BaseModel):
-    """One filter's verdict (``services.prior.filters.FilterVerdict``)."""
+    """One filter's verdict (``services.prior.filters.registry.FilterVerdict``)."""
 
     name: str
     passed: bool
@@ -374,7 +384,8 @@ class ModelInfo(BaseModel):
     id: str
     """Id used in requests."""
     path: str
-    """Checkpoint directory."""
+    """Checkpoint directory relative to ``DREAMCTL_HOME`` (``checkpoints/<id>``) or to the data
+    root holding it; the bare directory name for one elsewhere (never an absolute server path)."""
     default: bool
     """Used when a request names no model."""
     step: int
@@ -534,6 +545,106 @@ def batch_item_trajectory(item: dict[str, Any], where: str) -> RobotTrajectory:
         )
     except (KeyError, TypeError, AttributeError) as exc:
         raise InvalidInput(where, f"malformed batch item ({type(exc).__name__}: {exc})") from None
+
+
+class PageInfo(BaseModel):
+    """The paging fields of a :class:`TrajectoryPage` (the ``page`` entry of an npz page)."""
+
+    batch: str
+    offset: int = Field(ge=0)
+    limit: int = Field(ge=1)
+    total: int = Field(ge=0)
+    next_offset: int | None = Field(default=None, ge=0)
+
+
+def encode_page_npz(page: PageInfo, rows: list[tuple[int, RobotTrajectory]]) -> bytes:
+    """A ``/v1/batches/{id}/trajectories`` page as one npz (:data:`PAGE_NPZ_SCHEMA`, module doc).
+
+    Args:
+        page: Its paging fields.
+        rows: ``(index, trajectory)`` pairs, one clip length; each trajectory's task instance in
+            ``meta["task"]`` and its filter verdicts in ``meta["filters"]``.
+    """
+    import io
+    import json
+
+    ts = [t for _, t in rows]
+    T = ts[0].num_frames if ts else 0
+    J = len(JOINT_NAMES)
+    items = [
+        {"index": i, "instance": t.meta.get("task", {}), "filters": t.meta.get("filters", [])}
+        for i, t in rows
+    ]
+    arrays = {
+        "schema": np.array(PAGE_NPZ_SCHEMA),
+        "fps": np.array(FEATURE_FPS),
+        "joint_names": np.array(JOINT_NAMES),
+        "index": np.array([i for i, _ in rows], dtype=np.int64),
+        "root_pos": np.stack([t.root_pos for t in ts]) if ts else np.zeros((0, T, 3)),
+        "root_quat": np.stack([t.root_quat for t in ts]) if ts else np.zeros((0, T, 4)),
+        "joint_pos": np.stack([t.joint_pos for t in ts]) if ts else np.zeros((0, T, J)),
+        "hand_state": np.stack([t.hand_state if t.hand_state is not None else np.zeros((T, 2)) for t in ts])
+        if ts
+        else np.zeros((0, T, 2)),
+        "items": np.array(json.dumps(items)),
+        "page": np.array(page.model_dump_json()),
+    }
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)  # type: ignore[arg-type]
+    return buf.getvalue()
+
+
+def decode_page_npz(data: bytes, where: str = "page") -> tuple[PageInfo, list[RobotTrajectory]]:
+    """The inverse of :func:`encode_page_npz` (no pickle: ``allow_pickle=False``).
+
+    Returns:
+        ``(page, trajectories)``; each trajectory carries ``meta["task"]`` and ``meta["filters"]``
+        and ``source`` "prior batch item <index>".
+
+    Raises:
+        InvalidInput: not such a page (``where`` names it), or a malformed entry.
+    """
+    import io
+    import json
+    import zipfile
+
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            if str(z["schema"]) != PAGE_NPZ_SCHEMA:
+                raise InvalidInput(where, f"not a {PAGE_NPZ_SCHEMA} page (schema {str(z['schema'])!r})")
+            page = PageInfo.model_validate_json(str(z["page"]))
+            items = json.loads(str(z["items"]))
+            fps, names = float(z["fps"]), tuple(str(n) for n in z["joint_names"])
+            arrays = {
+                k: np.asarray(z[k], dtype=np.float64)
+                for k in ("root_pos", "root_quat", "joint_pos", "hand_state")
+            }
+    except InvalidInput:
+        raise
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        raise InvalidInput(where, f"malformed npz page ({type(exc).__name__}: {exc})") from None
+    if len(items) != len(arrays["root_pos"]):
+        raise InvalidInput(where, f"{len(items)} items for {len(arrays['root_pos'])} trajectories")
+    out = []
+    for k, item in enumerate(items):
+        try:
+            out.append(
+                RobotTrajectory(
+                    fps=fps,
+                    joint_names=names,
+                    root_pos=arrays["root_pos"][k],
+                    root_quat=arrays["root_quat"][k],
+                    joint_pos=arrays["joint_pos"][k],
+                    hand_state=arrays["hand_state"][k],
+                    source=f"prior batch item {item['index']}",
+                    meta={"task": item.get("instance"), "filters": item.get("filters", [])},
+                )
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InvalidInput(
+                f"{where}.items.{k}", f"malformed batch item ({type(exc).__name__}: {exc})"
+            ) from None
+    return page, out
 
 
 class PriorTrainRequest(BaseModel):

@@ -31,20 +31,20 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from protos.api import FiniteJsonObject
 from protos.embodiment import DOF27_JOINT_INDICES, JOINT_NAMES, NUM_JOINTS, G1Embodiment
 from protos.errors import InvalidInput
 from protos.reference_motion import REFERENCE_OFFSETS_S, REFERENCE_ROOT_DIM
 from protos.task_command import TaskCommandSpec
 
 if TYPE_CHECKING:  # pragma: no cover
-    import torch
+    pass
 
 __all__ = [
     "AUTONOMOUS_OBSERVATION",
@@ -53,20 +53,16 @@ __all__ = [
     "HAND_COMMAND_NAMES",
     "METADATA_FILES",
     "OBSERVATION_TERMS",
+    "POLICY_FILES",
     "REFERENCE_FILE",
     "REFERENCE_TERMS",
     "SCHEMA",
     "ActionOffset",
     "ObsTerm",
     "PolicyFormat",
-    "PolicyInfo",
-    "PolicyLoadRequest",
     "PolicyMetadata",
-    "PolicyUpload",
-    "build_rsl_rl_actor",
     "check_against_robot",
     "default_metadata",
-    "export_rsl_rl_actor",
     "metadata_path_for",
 ]
 
@@ -78,11 +74,26 @@ HAND_COMMAND_NAMES: tuple[str, ...] = ("left_hand", "right_hand")
 """The two hand open/close commands that follow the joint actions (paper §III-C)."""
 PolicyFormat = Literal["torchscript", "onnx"]
 """Exported policy file formats."""
+MAX_GAIN = 10_000.0
+"""Largest kp (N·m/rad) or kd (N·m·s/rad) accepted: 100 × the G1's largest kp (≈ 99, armature ×
+(2π·10 Hz)²); the gateway also checks the gains equal the robot's."""
+MAX_SCALE = 1000.0
+"""Largest magnitude of an observation scale, clip, action scale or hand threshold (they are
+O(0.01–100) in practice; bigger values are typing mistakes)."""
+MAX_CONTROL_HZ = 1000.0
+"""Highest policy rate, Hz (the physics runs at 200–500 Hz; the policy at 50 Hz)."""
+_METADATA = ConfigDict(extra="forbid", populate_by_name=True, allow_inf_nan=False)
+"""Metadata arrives in uploads too: no unknown fields, every float finite."""
+Gain = Annotated[float, Field(ge=0.0, le=MAX_GAIN)]
+Scale = Annotated[float, Field(ge=-MAX_SCALE, le=MAX_SCALE)]
+JointPos = Annotated[float, Field(ge=-2 * math.pi, le=2 * math.pi)]
+"""A joint angle, rad (G1 limits lie within ±3.1 rad)."""
 ActionOffset = Literal["default_pose", "reference"]
 """What joint actions are offsets from (:attr:`PolicyMetadata.action_offset`)."""
 METADATA_FILES: dict[PolicyFormat, str] = {"torchscript": "policy.pt.json", "onnx": "policy.onnx.json"}
 """Metadata file names inside a policy artifact directory, in the order the gateway prefers them."""
-_POLICY_FILES: dict[PolicyFormat, str] = {"torchscript": "policy.pt", "onnx": "policy.onnx"}
+POLICY_FILES: dict[PolicyFormat, str] = {"torchscript": "policy.pt", "onnx": "policy.onnx"}
+"""Policy file name by format."""
 
 OBSERVATION_TERMS: dict[str, int] = {
     "base_ang_vel": 3,
@@ -125,15 +136,15 @@ def metadata_path_for(policy_path: str | Path) -> Path:
 class ObsTerm(BaseModel):
     """One observation term: ``clip(scale * term(state), -clip, clip)``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     name: str = Field(min_length=1)
     """Term name, a key of :data:`OBSERVATION_TERMS` for the gateway to accept it."""
     size: int = Field(gt=0)
     """Number of values the term contributes."""
-    scale: float = 1.0
+    scale: float = Field(default=1.0, ge=-MAX_SCALE, le=MAX_SCALE)
     """Multiplier applied before clipping (e.g. 0.05 for joint velocities)."""
-    clip: float | None = Field(default=None, gt=0)
+    clip: float | None = Field(default=None, gt=0, le=MAX_SCALE)
     """Symmetric clip after scaling; None = no clip."""
 
 
@@ -162,7 +173,7 @@ def _finite_list(name: str, values: list[float]) -> list[float]:
 class PolicyMetadata(BaseModel):
     """Everything the gateway needs to run an exported policy, and to refuse one that does not fit."""
 
-    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+    model_config = _METADATA
 
     schema_: Literal["dreamctl.policy/1"] = Field(default="dreamctl.policy/1", alias="schema")
     """Always :data:`SCHEMA`."""
@@ -172,7 +183,7 @@ class PolicyMetadata(BaseModel):
     """File format of ``policy_file``."""
     policy_file: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
     """File name of the policy, in the metadata file's directory (no path separators)."""
-    control_hz: float = Field(default=CONTROL_HZ, gt=0)
+    control_hz: float = Field(default=CONTROL_HZ, gt=0, le=MAX_CONTROL_HZ)
     """Rate the policy was trained at, Hz."""
     joint_names: list[str]
     """Order of every per-joint array below; must equal ``embodiment.JOINT_NAMES``."""
@@ -180,15 +191,15 @@ class PolicyMetadata(BaseModel):
     """Joints driven by the action, in action order (27-DoF: all but waist roll/pitch)."""
     hand_command_names: list[str] = Field(default_factory=lambda: list(HAND_COMMAND_NAMES))
     """Hand commands that follow the joint actions."""
-    hand_command_threshold: float = 0.0
+    hand_command_threshold: float = Field(default=0.0, ge=-MAX_SCALE, le=MAX_SCALE)
     """Hand action above this ⇒ close (1), else open (0)."""
-    default_joint_pos: list[float]
+    default_joint_pos: list[JointPos]
     """Default pose, rad, per ``joint_names``; locked joints are held here."""
-    kp: list[float]
+    kp: list[Gain]
     """Position gains used in training, N·m/rad, per ``joint_names``."""
-    kd: list[float]
+    kd: list[Gain]
     """Velocity gains used in training, N·m·s/rad, per ``joint_names``."""
-    action_scale: list[float]
+    action_scale: list[Scale]
     """Per action joint, rad per unit action (a single number is broadcast)."""
     observation: list[ObsTerm] = Field(min_length=1)
     """Ordered observation terms."""
@@ -198,7 +209,7 @@ class PolicyMetadata(BaseModel):
     task_command: TaskCommandSpec | None = None
     """The task interface of an autonomous policy (clock length, target range): the gateway runs
     it from a task command validated against this. None: no task command (e.g. reference tracking)."""
-    meta: dict[str, Any] = Field(default_factory=dict)
+    meta: FiniteJsonObject = Field(default_factory=dict)
     """Free-form provenance (trainer job id, iteration, git revision...)."""
 
     @field_validator("action_scale", mode="before")
@@ -309,7 +320,7 @@ def default_metadata(
     return PolicyMetadata(
         task=task,
         format=fmt,
-        policy_file=_POLICY_FILES[fmt],
+        policy_file=POLICY_FILES[fmt],
         joint_names=list(JOINT_NAMES),
         action_joint_names=action_joints,
         default_joint_pos=robot.lock_waist(robot.default_pos).tolist(),
@@ -380,121 +391,3 @@ def check_against_robot(
     if problems:
         message = "; ".join(f"{f}: {r}" for f, r in problems)
         raise InvalidInput(f"metadata.{problems[0][0]}", f"policy does not match the robot: {message}")
-
-
-def build_rsl_rl_actor(
-    meta: PolicyMetadata, hidden_dims: Sequence[int] = (256, 128, 128), seed: int = 0
-) -> torch.nn.Module:
-    """A freshly initialised rsl-rl actor (``rsl_rl.models.MLPModel``, Gaussian head) for ``meta``.
-
-    rsl-rl ≥ 5 replaced ``ActorCritic`` with one ``MLPModel`` per role; this is the actor role.
-    """
-    import torch
-    from rsl_rl.models import MLPModel
-    from tensordict import TensorDict
-
-    torch.manual_seed(seed)
-    obs = TensorDict({"policy": torch.zeros(1, meta.obs_dim)}, batch_size=[1])
-    return MLPModel(
-        obs,
-        {"actor": ["policy"]},
-        "actor",
-        meta.action_dim,
-        hidden_dims=tuple(hidden_dims),
-        activation="elu",
-        obs_normalization=True,
-        distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0},
-    )
-
-
-def export_rsl_rl_actor(
-    actor: torch.nn.Module,
-    meta: PolicyMetadata,
-    out_dir: str | Path,
-    formats: Sequence[PolicyFormat] = ("torchscript", "onnx"),
-) -> dict[PolicyFormat, Path]:
-    """Export an rsl-rl ``MLPModel`` actor as rsl-rl's runner does, with one metadata file per format.
-
-    Args:
-        actor: The actor (``as_jit()`` / ``as_onnx()`` give the export wrappers).
-        meta: Its metadata; ``format`` and ``policy_file`` are set per exported file.
-        out_dir: Directory to write ``policy.pt`` / ``policy.onnx`` and their ``.json``.
-        formats: Which formats to write.
-
-    Returns:
-        Metadata path by format.
-    """
-    import torch
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    written: dict[PolicyFormat, Path] = {}
-    for fmt in formats:
-        path = out / _POLICY_FILES[fmt]
-        if fmt == "torchscript":
-            torch.jit.script(actor.as_jit().to("cpu")).save(str(path))  # type: ignore[operator]
-        else:
-            model = actor.as_onnx(verbose=False).to("cpu").eval()  # type: ignore[operator]
-            torch.onnx.export(
-                model,
-                model.get_dummy_inputs(),
-                str(path),
-                export_params=True,
-                opset_version=18,
-                external_data=False,  # one self-contained file (weights inline)
-                input_names=model.input_names,
-                output_names=model.output_names,
-            )
-        file_meta = meta.model_copy(update={"format": fmt, "policy_file": path.name})
-        written[fmt] = file_meta.save(metadata_path_for(path))
-    return written
-
-
-class PolicyUpload(BaseModel):
-    """A policy sent inline: its metadata and the policy file, base64-encoded."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    metadata: PolicyMetadata
-    """The metadata (``policy_file`` names the file the data is stored as)."""
-    data_base64: str = Field(min_length=1)
-    """The policy file's bytes, standard base64."""
-
-
-class PolicyLoadRequest(BaseModel):
-    """Body of ``POST /v1/policies``: exactly one of ``artifact_id``, ``path``, ``upload``."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    artifact_id: str | None = None
-    """A trainer job's policy artifact: ``$DREAMCTL_HOME/policies/<artifact_id>/``."""
-    path: str | None = None
-    """A metadata file (or a policy artifact directory) under the data roots."""
-    upload: PolicyUpload | None = None
-    """The policy itself; stored as a new artifact ``upload-<sha256 prefix>``."""
-
-    @model_validator(mode="after")
-    def _exactly_one(self) -> PolicyLoadRequest:
-        given = [n for n in ("artifact_id", "path", "upload") if getattr(self, n) is not None]
-        if len(given) != 1:
-            raise ValueError(f"give exactly one of artifact_id, path, upload (got {given or 'none'})")
-        return self
-
-
-class PolicyInfo(BaseModel):
-    """The loaded policy, as returned by ``POST /v1/policies``."""
-
-    task: str
-    """Task name."""
-    format: PolicyFormat
-    """File format."""
-    metadata_path: str
-    """Absolute path of the metadata file loaded."""
-    sha256: str
-    """Hash of the policy file."""
-    obs_dim: int
-    """Observation length."""
-    action_dim: int
-    """Action length."""
-    runtime: str
-    """Runtime executing it: ``torchscript``, ``onnxruntime`` or ``onnx-reference``."""

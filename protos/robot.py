@@ -2,12 +2,15 @@
 
 Keys (DESIGN.md "Zenoh"; ``{id}`` checked by :func:`check_robot_id`), all real-time priority:
 ``dreamctl/robot/{id}/state`` (StateMsg, robot → gateway, express, block), ``.../cmd``
-(CommandMsg, gateway → robot, express, drop if congested), ``.../estop`` (EStopMsg, anyone,
-reliable, block), ``.../status`` (JSON :class:`GatewayStatus`, gateway → anyone, ~2 Hz),
+(CommandMsg, gateway → robot, express, drop if congested), ``.../estop`` (EStopMsg, operator or
+gateway, reliable, block), ``.../status`` (JSON :class:`GatewayStatus`, gateway → anyone, ~2 Hz),
 ``.../task`` (JSON :class:`protos.task_command.TaskCommand`, gateway → robot side, reliable: the
-accepted task command of an autonomous policy, for whoever places the task's object) and
+accepted task command of an autonomous policy, for whoever places the task's object),
 ``.../start`` (JSON :class:`protos.task_command.TaskCommand`, operator → gateway, reliable: the
-Zenoh twin of ``POST /v1/control/start``; a refused one is reported in the status).
+Zenoh twin of ``POST /v1/control/start``; a refused one is reported in the status) and
+``.../reset`` (ResetMsg, operator → gateway → robot, reliable: the only message that clears an
+e-stop latch; a command never does). Who may put on each key is enforced by the ACLs of
+``services.robot_gateway.zenoh_io`` (docs/gateway.md "Zenoh access control").
 
 Every binary message is little-endian, packed, fixed size, and starts with the same 24-byte
 header; fields follow Unitree's ``LowState_`` / ``LowCmd_`` (per motor ``q, dq, tau_est`` and
@@ -30,6 +33,7 @@ StateMsg     452    q, dq, tau_est (29 f32 each), imu_quat (4 f32, w x y z), gyr
 CommandMsg   624    state_seq u64 (the state the command was computed from, 0 = none), q, dq,
                     tau, kp, kd (29 f32 each), hand_cmd (2 f32), crc u32
 EStopMsg     44     source (16 bytes ASCII, NUL-padded), crc u32
+ResetMsg     44     source (16 bytes ASCII, NUL-padded), crc u32 (the e-stop layout, magic ``DCRS``)
 ============ ====== ===============================================================================
 
 Decoders check size, magic, version, CRC and that every float is finite, and raise
@@ -45,14 +49,12 @@ import time
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Generic, Literal, TypeVar
+from typing import Generic, TypeVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from protos.embodiment import NUM_JOINTS
 from protos.errors import InvalidInput
-from protos.task_command import TaskCommand
 
 __all__ = [
     "CMD_FLAG_DAMPING",
@@ -65,6 +67,7 @@ __all__ = [
     "HEADER_SIZE",
     "KEY_PREFIX",
     "PROTOCOL_VERSION",
+    "RESET_MAGIC",
     "STATE_DTYPE",
     "STATE_FLAG_DAMPING",
     "STATE_FLAG_OBJECT_VALID",
@@ -72,19 +75,19 @@ __all__ = [
     "STATE_SIZE",
     "CommandMsg",
     "EStopMsg",
-    "GatewayMode",
-    "GatewayStatus",
     "MessageDecoder",
     "MessageError",
+    "ResetMsg",
     "RobotKeys",
-    "SafetyEventInfo",
     "StateMsg",
     "check_robot_id",
     "decode_command",
     "decode_estop",
+    "decode_reset",
     "decode_state",
     "encode_command",
     "encode_estop",
+    "encode_reset",
     "encode_state",
 ]
 
@@ -96,6 +99,8 @@ PROTOCOL_VERSION = 1
 """Version in the header of every binary message; decoders reject any other."""
 STATE_MAGIC, COMMAND_MAGIC, ESTOP_MAGIC = b"DCST", b"DCCM", b"DCES"
 """Magic bytes that open a state, command and e-stop message."""
+RESET_MAGIC = b"DCRS"
+"""Magic bytes that open a reset message (same layout as the e-stop)."""
 
 STATE_FLAG_OBJECT_VALID = 1
 """State flag: ``object_pose`` holds a measured pose (else it is zeros with an identity quaternion)."""
@@ -204,6 +209,15 @@ class RobotKeys:
         """
         return f"{KEY_PREFIX}/{self.robot_id}/start"
 
+    @property
+    def reset(self) -> str:
+        """``dreamctl/robot/{id}/reset``: a :class:`ResetMsg` that clears an e-stop latch.
+
+        Put by an operator (to the gateway) or the gateway (to the robot side); the ACLs of
+        ``services.robot_gateway.zenoh_io`` refuse it from any other identity.
+        """
+        return f"{KEY_PREFIX}/{self.robot_id}/reset"
+
 
 def _zeros() -> np.ndarray:
     return np.zeros(NUM_JOINTS)
@@ -273,6 +287,18 @@ class EStopMsg:
     """Sender wall-clock time, ns since the epoch."""
     source: str = ""
     """Who pressed it (up to 16 ASCII characters), for the safety log."""
+
+
+@dataclass
+class ResetMsg:
+    """An operator's reset: clears the e-stop latch (gateway and robot). Nothing else does."""
+
+    seq: int = 0
+    """Sender sequence number."""
+    stamp_ns: int = 0
+    """Sender wall-clock time, ns since the epoch."""
+    source: str = ""
+    """Who reset (up to 16 ASCII characters), for the safety log."""
 
 
 class MessageError(InvalidInput):
@@ -386,6 +412,23 @@ def decode_estop(payload: bytes | bytearray | memoryview) -> EStopMsg:
     return EStopMsg(seq=int(rec["seq"]), stamp_ns=int(rec["stamp_ns"]), source=source)
 
 
+def encode_reset(msg: ResetMsg) -> bytes:
+    """Serialise a reset to its 44-byte wire form (``source`` truncated to 16 bytes)."""
+    source = msg.source.encode("ascii", "replace")[:16]
+    return _pack(ESTOP_DTYPE, RESET_MAGIC, msg.seq, msg.stamp_ns, 0, source=source)
+
+
+def decode_reset(payload: bytes | bytearray | memoryview) -> ResetMsg:
+    """Parse and check a reset payload.
+
+    Raises:
+        MessageError: Wrong size, magic, version or CRC.
+    """
+    rec = _unpack("reset", ESTOP_DTYPE, RESET_MAGIC, payload)
+    source = bytes(rec["source"]).rstrip(b"\0").decode("ascii", "replace")
+    return ResetMsg(seq=int(rec["seq"]), stamp_ns=int(rec["stamp_ns"]), source=source)
+
+
 _M = TypeVar("_M")
 
 
@@ -431,73 +474,3 @@ class MessageDecoder(Generic[_M]):
             return None
         self.accepted += 1
         return msg
-
-
-GatewayMode = Literal["idle", "ramp_in", "running", "ramp_out", "damping"]
-"""Control-loop modes of the gateway (docs/gateway.md has the state machine)."""
-
-
-class SafetyEventInfo(BaseModel):
-    """One safety-layer event, as reported in :class:`GatewayStatus`."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    time_ns: int
-    """Wall-clock time of the event, ns since the epoch."""
-    kind: str
-    """``stale_state``, ``seq_gap``, ``tilt``, ``estop``, ``soft_limit``, ``action_clamp``, ..."""
-    detail: str = ""
-    """Human-readable detail (which joint, how old, who pressed e-stop)."""
-    mode_after: GatewayMode
-    """The mode the gateway is in after handling the event."""
-
-
-class GatewayStatus(BaseModel):
-    """Body of ``GET /v1/status`` and the JSON published on ``dreamctl/robot/{id}/status``."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    robot_id: str
-    """The controlled robot."""
-    mode: GatewayMode
-    """Current control mode."""
-    policy: str | None = None
-    """``task (file)`` of the loaded policy, or None."""
-    ticks: int = 0
-    """Control periods executed since start-up."""
-    loop_hz: float = 0.0
-    """Measured control rate over the last 100 periods, Hz."""
-    jitter_p50_ms: float = 0.0
-    """Median wake-up lateness against the absolute deadline, ms."""
-    jitter_p99_ms: float = 0.0
-    """99th percentile wake-up lateness, ms."""
-    compute_p99_ms: float = 0.0
-    """99th percentile of the per-period work (observation, inference, publish), ms."""
-    overruns: int = 0
-    """Periods whose work ran past the next deadline (the missed deadlines are skipped)."""
-    last_state_age_ms: float | None = None
-    """Age of the newest state by the gateway's receive clock, ms; None before the first state."""
-    last_state_seq: int = 0
-    """``seq`` of the newest state."""
-    commands_sent: int = 0
-    """Commands published."""
-    states_received: int = 0
-    """Valid states received."""
-    states_missed: int = 0
-    """States lost in transit, from gaps in ``seq``."""
-    decode_errors: dict[str, int] = Field(default_factory=dict)
-    """Rejected payloads by ``<kind>.<code>`` (``state.magic``, ``estop.size``, ...)."""
-    safety_events: list[SafetyEventInfo] = Field(default_factory=list)
-    """Most recent safety events, oldest first (per-tick clamps at most once a second)."""
-    safety_counts: dict[str, int] = Field(default_factory=dict)
-    """Safety events so far by kind, every clamp counted."""
-    task_command: TaskCommand | None = None
-    """The task command of the current (or last) run of a policy with a task interface; None
-    before one, for other sources, and after a new policy is loaded."""
-    episode_t_s: float | None = None
-    """Episode clock of the policy: the t its next ``running`` tick observes, s (0 from a start
-    until ``running`` begins, then +1/control_hz per tick); None without a ``clock`` term."""
-    start_refusals: int = 0
-    """Start requests on the Zenoh ``start`` key refused (malformed, invalid command, conflict)."""
-    last_start_refusal: str | None = None
-    """Why the newest refused Zenoh start request was refused (``field: reason``)."""

@@ -20,6 +20,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from protos.api import FiniteJsonObject
 from protos.embodiment import FEATURE_KEYPOINT_NAMES
 
 __all__ = [
@@ -371,14 +372,14 @@ class HandSchedule(BaseModel):
 
 
 class FilterSpec(BaseModel):
-    """A filter asked for by name with parameters (``services.prior.filters.FILTERS``)."""
+    """A filter asked for by name with parameters (``services.prior.filters.registry.FILTERS``)."""
 
     model_config = _FROZEN
 
     name: str
     """Registered filter name, e.g. ``target_error``."""
-    params: dict[str, Any] = Field(default_factory=dict)
-    """Overrides of the filter's documented parameters."""
+    params: FiniteJsonObject = Field(default_factory=dict)
+    """Overrides of the filter's documented parameters (no ``inf`` or ``NaN`` inside)."""
 
 
 class TaskInstance(BaseModel):

@@ -54,9 +54,11 @@ __all__ = [
     "MIB",
     "MIN_TOKEN_LENGTH",
     "CommonSettings",
+    "JobQueueSettings",
     "LogLevel",
     "clear_settings_cache",
     "load_settings",
+    "public_path",
     "resolve_data_path",
     "resolve_data_paths",
 ]
@@ -104,6 +106,14 @@ class CommonSettings(BaseSettings):
     """Bearer token required on mutating HTTP methods; ``None`` leaves them open.
     Env ``DREAMCTL_API_TOKEN``; at least :data:`MIN_TOKEN_LENGTH` characters, no whitespace."""
 
+    api_read_token: SecretStr | None = Field(
+        default=None, validation_alias=AliasChoices("DREAMCTL_API_READ_TOKEN")
+    )
+    """Bearer token required on reads of artifacts and status (every ``/v1`` GET but a service's
+    static descriptions; ``api_token`` is accepted too); ``None`` leaves reads open. ``/healthz``,
+    ``/metrics``, ``/docs`` and ``/openapi.json`` stay open either way. Env
+    ``DREAMCTL_API_READ_TOKEN``; the same rules as ``api_token``."""
+
     log_level: LogLevel = Field(default="INFO", validation_alias=AliasChoices("DREAMCTL_LOG_LEVEL"))
     """Root log level. Env ``DREAMCTL_LOG_LEVEL``."""
 
@@ -131,7 +141,7 @@ class CommonSettings(BaseSettings):
             raise ValueError("must start with redis://, rediss:// or unix://")
         return value
 
-    @field_validator("api_token")
+    @field_validator("api_token", "api_read_token")
     @classmethod
     def _token_strength(cls, value: SecretStr | None) -> SecretStr | None:
         if value is None:
@@ -172,6 +182,24 @@ class CommonSettings(BaseSettings):
         if not self.data_roots:
             object.__setattr__(self, "data_roots", [self.home / "data"])
         return self
+
+
+class JobQueueSettings(CommonSettings):
+    """The job-queue settings every service with a job stream shares (``queue.JobService``).
+
+    A service's settings subclass this (with their own ``env_prefix``); a service whose jobs
+    need another claim time overrides ``claim_idle_ms`` with its reason.
+    """
+
+    queue_prefix: str = Field(default="dreamctl", pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+    """Prefix of every Redis key of the service (tests use their own to share one server)."""
+    claim_idle_ms: int = Field(default=60_000, ge=100)
+    """A job whose worker stopped heartbeating this long is re-claimed by another worker (and
+    resumes from what the last one stored), ms."""
+    max_attempts: int = Field(default=3, ge=1, le=100)
+    """Attempts per job before it is dead-lettered."""
+    block_ms: int = Field(default=2000, ge=10, le=60_000)
+    """How long a worker's read waits for a job, ms (also how quickly it notices a stop signal)."""
 
 
 @functools.cache
@@ -225,7 +253,18 @@ def _confined(path: Path, roots: list[Path]) -> bool:
 
 
 def _resolve(settings: CommonSettings, user_path: str, field: str) -> tuple[Path, str]:
-    """Resolved, confined literal prefix of ``user_path`` and its glob tail."""
+    """Resolved, confined literal prefix of ``user_path`` and its glob tail.
+
+    An OS error on the way (a name over the file system's 255-byte limit, a loop of symlinks)
+    is bad input too: :class:`InvalidInput` naming ``field``, never a 500.
+    """
+    try:
+        return _resolve_unchecked(settings, user_path, field)
+    except OSError as exc:
+        raise InvalidInput(field, f"{user_path[:80]!r} cannot be resolved ({exc.strerror})") from None
+
+
+def _resolve_unchecked(settings: CommonSettings, user_path: str, field: str) -> tuple[Path, str]:
     if not user_path.strip():
         raise InvalidInput(field, "must be a non-empty path")
     if "\x00" in user_path:
@@ -290,9 +329,33 @@ def resolve_data_paths(settings: CommonSettings, user_path: str, field: str) -> 
         if not prefix.exists():
             raise InvalidInput(field, f"{user_path!r} does not exist")
         return [prefix]
-    found = glob.glob(tail, root_dir=prefix, recursive=True)
-    matches = sorted({(prefix / match).resolve() for match in found})
+    try:
+        found = glob.glob(tail, root_dir=prefix, recursive=True)
+        matches = sorted({(prefix / match).resolve() for match in found})
+    except OSError as exc:
+        raise InvalidInput(field, f"{user_path[:80]!r} cannot be expanded ({exc.strerror})") from None
     for match in matches:
         if not _confined(match, settings.data_roots):
             raise InvalidInput(field, f"{user_path!r} matches {match}, outside the data roots")
     return matches
+
+
+def public_path(settings: CommonSettings, path: Path | str) -> str:
+    """How an API response names a server-side file: never by its absolute path.
+
+    Args:
+        settings: Supplies ``home`` and ``data_roots``.
+        path: A file or directory on the server.
+
+    Returns:
+        The POSIX path relative to a data root holding it (as requests name inputs), else
+        relative to ``DREAMCTL_HOME`` (``datasets/<id>``, ``policies/<id>/policy.pt.json``), else
+        the bare file name.
+    """
+    resolved = _absolute(Path(path))
+    for root in settings.data_roots:
+        if resolved.is_relative_to(root):
+            return resolved.relative_to(root).as_posix() or "."
+    if resolved.is_relative_to(settings.home):
+        return resolved.relative_to(settings.home).as_posix() or "."
+    return resolved.name

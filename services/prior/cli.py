@@ -13,7 +13,7 @@ from protos.errors import InvalidInput
 
 if TYPE_CHECKING:  # pragma: no cover
     from protos.api_prior import SampleRequest
-    from services.prior.serving import BatchOutcome
+    from services.prior.sampling.serving import BatchOutcome
 
 __all__ = ["parse_constraint", "register"]
 
@@ -60,6 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--init-from", type=Path, help="MDM checkpoint (.pt) to initialise the base branch")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    _device_arguments(t)
     t.add_argument("--no-resume", action="store_true", help="start over even if --out has a checkpoint")
     t.set_defaults(func=_train)
 
@@ -89,6 +90,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--preset", default="fast", help="guidance preset: fast (default) or omnicontrol")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", type=Path, required=True, help="directory for sample_XX.npz + samples.json")
+    _device_arguments(s)
     s.set_defaults(func=_sample)
     _add_eval(ps)
     _add_baseline(ps)
@@ -98,7 +100,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _add_server(sub: argparse._SubParsersAction, ps: argparse._SubParsersAction) -> None:
     """``serve prior``, ``prior worker``, ``prior train-worker``, ``bench prior-server`` (docs/prior.md)."""
-    from services.common.cli_groups import add_serve_arguments, subgroup
+    from services.cli.groups import add_serve_arguments, subgroup
 
     serve = subgroup(sub, "serve", "run a service's HTTP API")
     p = serve.add_parser("prior", help="the prior server: sampling, task templates, reference batches")
@@ -110,6 +112,7 @@ def _add_server(sub: argparse._SubParsersAction, ps: argparse._SubParsersAction)
         help="checkpoint directory or id under $DREAMCTL_HOME/checkpoints (repeatable; first = default)",
     )
     p.add_argument("--threads", type=int, help="torch threads")
+    _device_arguments(p)
     add_serve_arguments(p, default_port=8102)
     p.set_defaults(func=_serve)
 
@@ -119,6 +122,7 @@ def _add_server(sub: argparse._SubParsersAction, ps: argparse._SubParsersAction)
     ):
         w = ps.add_parser(name, help=f"run {what}")
         w.add_argument("--threads", type=int, help="torch threads")
+        _device_arguments(w)
         w.add_argument("--max-jobs", type=int, help="exit after this many jobs (default: until SIGTERM)")
         w.set_defaults(func=func)
 
@@ -138,6 +142,34 @@ def _add_server(sub: argparse._SubParsersAction, ps: argparse._SubParsersAction)
     b.add_argument("--threads", type=int, help="torch threads of the server and the offline arm")
     b.add_argument("--port", type=int, default=0, help="server port (0: a free one)")
     b.set_defaults(func=_bench_server)
+    from services.prior.evaluation.bench_device import add_arguments as device_bench_arguments
+
+    d = bench.add_parser("prior-device", help="prior training steps/s and fast-preset s/sample, GPU vs CPU")
+    device_bench_arguments(d)
+    d.set_defaults(func=_bench_device)
+
+
+def _device_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", help="torch device: cpu (default), cuda, cuda:N (DREAMCTL_PRIOR_DEVICE)")
+    p.add_argument(
+        "--mixed-precision",
+        action="store_true",
+        default=None,
+        help="bf16 autocast for the transformer (DREAMCTL_PRIOR_MIXED_PRECISION)",
+    )
+
+
+def _device_of(args: argparse.Namespace) -> tuple[str, bool]:
+    """``--device`` / ``--mixed-precision``, else the settings', checked (``InvalidInput --device``)."""
+    from services.common.devices import torch_device
+    from services.common.settings import load_settings
+    from services.prior.config import PriorSettings
+
+    settings = load_settings(PriorSettings)
+    device = args.device or settings.device
+    torch_device(device, "--device")
+    amp = settings.mixed_precision if args.mixed_precision is None else bool(args.mixed_precision)
+    return device, amp
 
 
 def _settings_with(args: argparse.Namespace, **fields: object) -> object:
@@ -149,30 +181,41 @@ def _settings_with(args: argparse.Namespace, **fields: object) -> object:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from services.common.cli_groups import run_app
+    from services.cli.groups import run_app
 
-    settings = _settings_with(args, checkpoints=args.checkpoint, torch_threads=args.threads)
-    return run_app("services.prior.app:create_app", args, settings=settings)
+    device, amp = _device_of(args)
+    settings = _settings_with(
+        args, checkpoints=args.checkpoint, torch_threads=args.threads, device=device, mixed_precision=amp
+    )
+    return run_app("services.prior.api.app:create_app", args, settings=settings)
 
 
 def _worker(args: argparse.Namespace) -> int:
-    from services.prior.worker import run_worker
+    from services.prior.batches.worker import run_worker
 
-    settings = _settings_with(args, torch_threads=args.threads)
+    device, amp = _device_of(args)
+    settings = _settings_with(args, torch_threads=args.threads, device=device, mixed_precision=amp)
     run_worker(settings, max_jobs=args.max_jobs)  # type: ignore[arg-type]
     return 0
 
 
 def _train_worker(args: argparse.Namespace) -> int:
-    from services.prior.train_worker import run_train_worker
+    from services.prior.training.worker import run_train_worker
 
-    settings = _settings_with(args, torch_threads=args.threads)
+    device, amp = _device_of(args)
+    settings = _settings_with(args, torch_threads=args.threads, device=device, mixed_precision=amp)
     run_train_worker(settings, max_jobs=args.max_jobs)  # type: ignore[arg-type]
     return 0
 
 
+def _bench_device(args: argparse.Namespace) -> int:
+    from services.prior.evaluation.bench_device import run
+
+    return run(args)
+
+
 def _bench_server(args: argparse.Namespace) -> int:
-    from services.prior.bench_server import BenchConfig, bench_prior_server
+    from services.prior.evaluation.bench_server import BenchConfig, bench_prior_server
 
     cfg = BenchConfig(
         checkpoint=args.checkpoint,
@@ -190,7 +233,7 @@ def _bench_server(args: argparse.Namespace) -> int:
 
 
 def _add_baseline(ps: argparse._SubParsersAction) -> None:
-    """Add ``prior baseline-calib`` (services.prior.baseline_calib, docs/prior.md)."""
+    """Add ``prior baseline-calib`` (services.prior.evaluation.calibration, docs/prior.md)."""
     b = ps.add_parser(
         "baseline-calib", help="prompt calibration with a human-space model vs the robot-space prior"
     )
@@ -245,7 +288,7 @@ def _parse_scales(text: str) -> tuple[float, ...]:
 def _baseline(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from services.prior.baseline_calib import CalibConfig
+    from services.prior.evaluation.calibration import CalibConfig
 
     cfg = CalibConfig(
         task=args.task,
@@ -269,9 +312,9 @@ def _baseline(args: argparse.Namespace) -> int:
         raise InvalidInput("--human-checkpoint", "give a human-space checkpoint, or --train-human")
     import torch
 
-    from services.prior import baseline_calib as bc
-    from services.prior.evaluator import load_windows
-    from services.prior.train import TRAIN_PRESETS
+    from services.prior.evaluation import calibration as bc
+    from services.prior.evaluation.evaluate import load_windows
+    from services.prior.training.loop import TRAIN_PRESETS
 
     torch.set_num_threads(args.threads)
     human_ck = args.human_checkpoint or args.out.with_name(args.out.stem + "_human")
@@ -313,7 +356,7 @@ def _baseline(args: argparse.Namespace) -> int:
 
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:
-    from services.common.cli_groups import subgroup
+    from services.cli.groups import subgroup
 
     bench = subgroup(sub, "bench", "side-by-side benchmarks against named references")
     p = bench.add_parser("prior", help="omnicontrol preset vs the fast default on the same prompts")
@@ -329,8 +372,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 def _bench(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from services.prior.bench import bench_prior
-    from services.prior.guidance import PRESETS
+    from services.prior.evaluation.bench import bench_prior
+    from services.prior.sampling.guidance import PRESETS
 
     omni = replace(PRESETS["omnicontrol"], steps=args.omnicontrol_steps)
     bench_prior(
@@ -342,8 +385,8 @@ def _bench(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from services.prior.data import load_mixture
-    from services.prior.train import TRAIN_PRESETS, train
+    from services.prior.training.data import load_mixture
+    from services.prior.training.loop import TRAIN_PRESETS, train
 
     if args.preset not in TRAIN_PRESETS:
         raise InvalidInput("--preset", f"unknown preset {args.preset!r}; choose from {sorted(TRAIN_PRESETS)}")
@@ -352,8 +395,19 @@ def _train(args: argparse.Namespace) -> int:
     cfg = replace(cfg, seed=args.seed, **{k: v for k, v in overrides.items() if v is not None})
     if args.init_from:
         cfg = replace(cfg, init_from=str(args.init_from))
+    device, amp = _device_of(args)
     datasets, weights, mean, std = load_mixture(args.dataset, split="train")
-    result = train(args.out, datasets, weights, mean, std, cfg, resume=not args.no_resume)
+    result = train(
+        args.out,
+        datasets,
+        weights,
+        mean,
+        std,
+        cfg,
+        resume=not args.no_resume,
+        device=device,
+        mixed_precision=amp,
+    )
     print(
         json.dumps(
             {
@@ -373,7 +427,7 @@ def _sample_request(args: argparse.Namespace) -> SampleRequest:
 
     from protos.api_prior import MAX_LENGTH_S, MAX_SAMPLES_PER_REQUEST, ConstraintSpec, SampleRequest
     from protos.tasks import FilterSpec
-    from services.prior.guidance import PRESETS
+    from services.prior.sampling.guidance import PRESETS
 
     if args.preset not in PRESETS:
         raise InvalidInput("--preset", f"unknown preset {args.preset!r}; choose from {sorted(PRESETS)}")
@@ -422,8 +476,8 @@ def _sample(args: argparse.Namespace) -> int:
     """
     import numpy as np
 
-    from services.prior.pipeline import load_pipeline
-    from services.prior.serving import answer, merge_outcomes, next_round, prepare, run_batch
+    from services.prior.sampling.pipeline import load_pipeline
+    from services.prior.sampling.serving import answer, merge_outcomes, next_round, prepare, run_batch
 
     req = _sample_request(args)
     try:
@@ -432,7 +486,8 @@ def _sample(args: argparse.Namespace) -> int:
         m = re.match(r"^body\.(constraints|filters)\.(\d+)(.*)$", exc.field)
         flag = f"--{m[1][:-1]}[{m[2]}]{m[3]}" if m else exc.field
         raise InvalidInput(flag, exc.reason) from None
-    pipe = load_pipeline(args.checkpoint)
+    device, amp = _device_of(args)
+    pipe = load_pipeline(args.checkpoint, device=device, mixed_precision=amp)
     rounds: list[BatchOutcome] = []
     while (part := next_round(prepared, rounds)) is not None:
         rounds.extend(run_batch(pipe, [part]))
@@ -493,7 +548,7 @@ def _sample(args: argparse.Namespace) -> int:
 
 
 def _add_eval(ps: argparse._SubParsersAction) -> None:
-    """Add ``prior eval`` and ``prior train-evaluator`` (services.prior.evaluator, docs/prior.md)."""
+    """Add ``prior eval`` and ``prior train-evaluator`` (``evaluation.evaluate``, docs/prior.md)."""
     e = ps.add_parser("eval", help="FID, R-precision, diversity, control and skating metrics of a checkpoint")
     e.add_argument("--checkpoint", type=Path, required=True, help="prior checkpoint directory")
     e.add_argument("--dataset", type=Path, required=True, help="robot-space dataset directory")
@@ -507,6 +562,7 @@ def _add_eval(ps: argparse._SubParsersAction) -> None:
     e.add_argument("--batch-size", type=int, default=16)
     e.add_argument("--preset", default="fast", help="guidance preset: fast (default) or omnicontrol")
     e.add_argument("--rows", default="text_only,controlled", help="generated rows, comma-separated")
+    _device_arguments(e)
     e.add_argument(
         "--control-keypoint",
         action="append",
@@ -534,8 +590,8 @@ def _add_eval(ps: argparse._SubParsersAction) -> None:
 def _fit_evaluator(dataset: Path, split: str, out: Path, overrides: dict[str, object]) -> dict[str, object]:
     from dataclasses import replace
 
-    from services.prior.eval_model import EvaluatorTrainConfig, save_evaluator, train_evaluator
-    from services.prior.evaluator import load_windows
+    from services.prior.evaluation.embedding import EvaluatorTrainConfig, save_evaluator, train_evaluator
+    from services.prior.evaluation.evaluate import load_windows
 
     cfg = replace(EvaluatorTrainConfig(), **{k: v for k, v in overrides.items() if v is not None})
     ev, _ = train_evaluator(load_windows(dataset, split), cfg)
@@ -550,7 +606,7 @@ def _train_evaluator(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from services.prior.evaluator import EvalConfig, load_windows, report_markdown, run_eval
+    from services.prior.evaluation.evaluate import EvalConfig, load_windows, report_markdown, run_eval
 
     cfg = EvalConfig(
         num_samples=args.num_samples,
@@ -570,6 +626,9 @@ def _eval(args: argparse.Namespace) -> int:
             _fit_evaluator(args.dataset, "train", evaluator, {"seed": args.seed})
             trained = True
     meta = {"dataset": str(args.dataset), "split": args.split, "evaluator_trained_here": trained}
-    report = run_eval(args.checkpoint, evaluator, windows, args.out, cfg, meta=meta)
+    device, amp = _device_of(args)
+    report = run_eval(
+        args.checkpoint, evaluator, windows, args.out, cfg, meta=meta, device=device, mixed_precision=amp
+    )
     print(report_markdown(report))
     return 0

@@ -12,35 +12,16 @@ from typing import Annotated
 
 import zenoh
 from fastapi import APIRouter, Depends, FastAPI, Request
-from pydantic import BaseModel, ConfigDict
 from starlette.exceptions import HTTPException
 
-from protos.policy import PolicyInfo, PolicyLoadRequest
-from protos.robot import GatewayMode, GatewayStatus
-from protos.task_command import TaskCommand
+from protos.api_gateway import ControlResponse, GatewayStatus, PolicyInfo, PolicyLoadRequest, StartRequest
 from services.common.app import create_app, metrics_registry, settings_dependency
+from services.common.settings import public_path
 from services.robot_gateway.config import GatewaySettings
 from services.robot_gateway.gateway import Gateway, GatewayConflict
 from services.robot_gateway.service import GatewayCollector, open_gateway, resolve_policy_request
 
-__all__ = ["ControlResponse", "StartRequest", "create_gateway_app"]
-
-
-class ControlResponse(BaseModel):
-    """Body returned by the control routes."""
-
-    mode: GatewayMode
-    """The gateway's mode after the request."""
-
-
-class StartRequest(BaseModel):
-    """Optional body of ``POST /v1/control/start``."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    command: TaskCommand | None = None
-    """The task command of an autonomous policy (its goal in the start frame), validated against
-    the policy's ``task_command`` spec; None for a policy without one, or a replay."""
+__all__ = ["create_gateway_app"]
 
 
 def get_gateway(request: Request) -> Gateway:
@@ -64,12 +45,16 @@ status = APIRouter(tags=["status"])
 
 @policies.post("", responses={409: {"description": "The loop is active"}})
 def load_policy(body: PolicyLoadRequest, gateway: GatewayDep, settings: SettingsDep) -> PolicyInfo:
-    """Load a policy by artifact id, by path, or from an inline upload; refuse a mismatched one."""
-    path = resolve_policy_request(body, settings)
+    """Load a policy by artifact id, by path, or from an inline upload; refuse a mismatched one.
+
+    An upload is checked against the robot before it is stored: a refused one leaves no files.
+    """
+    path = resolve_policy_request(body, settings, check=gateway.check_policy)
     try:
-        return gateway.load_policy(path)
+        info = gateway.load_policy(path)
     except GatewayConflict as exc:
         raise _conflict(exc) from None
+    return info.model_copy(update={"metadata_path": public_path(settings, info.metadata_path)})
 
 
 @control.post(
@@ -98,6 +83,13 @@ def estop(gateway: GatewayDep, request: Request) -> ControlResponse:
     """Damping now."""
     client = request.client.host if request.client else "unknown"
     return ControlResponse(mode=gateway.estop(f"http:{client}"))
+
+
+@control.post("/reset")
+def reset(gateway: GatewayDep, request: Request) -> ControlResponse:
+    """Clear the e-stop latch (here and on the robot side); the mode stays damping until a start."""
+    client = request.client.host if request.client else "unknown"
+    return ControlResponse(mode=gateway.reset(f"http:{client}"))
 
 
 @status.get("/status")

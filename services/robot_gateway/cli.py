@@ -1,4 +1,9 @@
-"""``dreamctl gateway run|replay|estop``, ``dreamctl sim-robot`` and ``dreamctl serve gateway``."""
+"""``dreamctl gateway run|replay|estop|reset``, ``dreamctl sim-robot`` and ``dreamctl serve gateway``.
+
+Every Zenoh session is authenticated and ACL'd by default (credentials under
+``<DREAMCTL_HOME>/zenoh``, made on first start: ``services.common.zenoh_auth``); ``--insecure``
+is the only way to run without, and says so at WARNING at every start.
+"""
 
 from __future__ import annotations
 
@@ -13,8 +18,9 @@ from pathlib import Path
 from typing import Any
 
 from protos.errors import InvalidInput
-from services.common.cli_groups import subgroup
+from services.cli.groups import subgroup
 from services.common.g1_scene import PHYSICS_HZ
+from services.robot_gateway import bridge_cli
 
 __all__ = ["register"]
 
@@ -25,7 +31,48 @@ def _zenoh_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot-id", help="robot id (keys dreamctl/robot/ID/*); default g1")
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help="zenoh endpoint")
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="zenoh endpoint")
-    p.add_argument("--zenoh-config", type=Path, help="zenoh JSON5 config file to start from")
+    p.add_argument("--zenoh-config", type=Path, help="zenoh JSON5 config file to start from (TLS, ...)")
+    p.add_argument(
+        "--zenoh-credentials",
+        type=Path,
+        metavar="DIR",
+        help="zenoh credentials directory (default <DREAMCTL_HOME>/zenoh, created on first start)",
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="no zenoh authentication or ACL: anyone on the network can command the robot (logged)",
+    )
+
+
+def _robot_side_args(p: argparse.ArgumentParser) -> None:
+    """Zenoh options of whatever is the robot toward the gateway (sim robot, robot bridge)."""
+    _zenoh_args(p)
+
+
+def _robot_session(args: argparse.Namespace) -> Any:
+    """The Zenoh session of the robot side, shared by sim robot and bridge.
+
+    Identity ``robot`` with the credentials of ``--zenoh-credentials`` (default
+    ``<DREAMCTL_HOME>/zenoh``, created on first start), enforcing ``zenoh_io.robot_acl`` on its
+    listener; ``--insecure``: neither (logged at WARNING).
+    """
+    from services.common.settings import load_settings
+    from services.common.zenoh_auth import ensure_credentials, zenoh_credentials_dir
+    from services.robot_gateway.zenoh_io import link_config, open_session
+
+    credentials = None
+    if not args.insecure:
+        root = args.zenoh_credentials or zenoh_credentials_dir(load_settings().home)
+        credentials = ensure_credentials(root)
+    zconf = link_config(
+        "robot",
+        credentials,
+        listen=args.listen or (),
+        connect=args.connect or (),
+        base_file=args.zenoh_config,
+    )
+    return open_session(zconf)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -55,12 +102,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     rep.add_argument("--wait-state-s", type=float, default=10.0, help="how long to wait for robot state")
     rep.set_defaults(func=_replay)
 
-    est = gsub.add_parser("estop", help="send an e-stop on dreamctl/robot/ID/estop (reliable)")
+    est = gsub.add_parser("estop", help="send an e-stop on dreamctl/robot/ID/estop as the operator")
     _zenoh_args(est)
     est.set_defaults(func=_estop)
 
-    sim = sub.add_parser("sim-robot", help="MuJoCo G1 speaking the robot protocol over Zenoh")
-    _zenoh_args(sim)
+    rst = gsub.add_parser(
+        "reset", help="clear the e-stop latch (gateway and robot) as the operator: dreamctl/robot/ID/reset"
+    )
+    _zenoh_args(rst)
+    rst.set_defaults(func=_reset)
+
+    sim = sub.add_parser("sim-robot", help="MuJoCo G1 speaking the robot protocol over Zenoh (or DDS)")
     sim.add_argument("--task", default="none", help="task scene (none, punch, ...)")
     sim.add_argument(
         "--physics-hz",
@@ -85,11 +137,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--video-fps", type=float, default=25.0, help="frame rate of the .gif (default 25)")
     sim.add_argument("--duration", type=float, help="stop after this many seconds")
     sim.add_argument("--stats-out", type=Path, help="write latency/loop statistics JSON here at exit")
-    sim.add_argument("--acl", action="store_true", help="enforce the robot ACL: only 'gateway' commands")
-    sim.add_argument("--gateway-user", action="append", help="user allowed to command (with --acl)")
-    sim.add_argument("--dictionary", type=Path, help="user:password file for connecting peers")
+    _robot_side_args(sim)
     sim.add_argument("--realtime-priority", type=int, help="SCHED_FIFO priority (needs root)")
+    bridge_cli.add_sim_dds_arguments(sim)
     sim.set_defaults(func=_sim_robot)
+    bridge_cli.register(sub, _robot_side_args)
 
     serve = subgroup(sub, "serve", "run a service's HTTP API").add_parser(
         "gateway", help="the robot gateway (settings from DREAMCTL_GATEWAY_*)"
@@ -116,6 +168,8 @@ def _settings(args: argparse.Namespace, **extra: Any) -> Any:
         "zenoh_connect": args.connect,
         "zenoh_listen": args.listen,
         "zenoh_config": args.zenoh_config,
+        "zenoh_credentials": args.zenoh_credentials,
+        "zenoh_insecure": True if args.insecure else None,
         **extra,
     }
     return GatewaySettings(**{k: v for k, v in overrides.items() if v is not None})
@@ -225,27 +279,39 @@ def _replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def _estop(args: argparse.Namespace) -> int:
+def _operator_put(args: argparse.Namespace, what: str) -> int:
     from protos.robot import RobotKeys
     from services.robot_gateway.service import session_from_settings
-    from services.robot_gateway.zenoh_io import publish_estop
+    from services.robot_gateway.zenoh_io import publish_estop, publish_reset
 
     settings = _settings(args)
-    session = session_from_settings(settings)
+    session = session_from_settings(settings, identity="operator")
     try:
         time.sleep(0.5)  # let the peers' subscriptions arrive before the (reliable) put
-        publish_estop(session, RobotKeys(settings.robot_id), "cli")
+        if not list(session.info.peers_zid()):
+            raise InvalidInput("--connect", "no peer reached: wrong endpoint or credentials")
+        publish = publish_estop if what == "e-stop" else publish_reset
+        publish(session, RobotKeys(settings.robot_id), "cli")
     finally:
         session.close()
-    print(f"e-stop sent to {settings.robot_id}")
+    print(f"{what} sent to {settings.robot_id}")
     return 0
 
 
+def _estop(args: argparse.Namespace) -> int:
+    return _operator_put(args, "e-stop")
+
+
+def _reset(args: argparse.Namespace) -> int:
+    return _operator_put(args, "reset")
+
+
 def _sim_robot(args: argparse.Namespace) -> int:
+    if args.dds:
+        return bridge_cli.run_dds_sim(args)
     if args.video is not None and "DISPLAY" not in os.environ:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; read at import
     from services.robot_gateway.sim_node import SimNodeConfig, SimRobotNode, write_stats
-    from services.robot_gateway.zenoh_io import open_session, robot_acl, zenoh_config
 
     config = SimNodeConfig(
         robot_id=args.robot_id or "g1",
@@ -260,15 +326,7 @@ def _sim_robot(args: argparse.Namespace) -> int:
     from services.robot_gateway.scheduler import set_realtime
 
     set_realtime(args.realtime_priority)  # before the session: Zenoh's threads inherit it
-    acl = robot_acl(tuple(args.gateway_user or ("gateway",))) if args.acl else None
-    zconf = zenoh_config(
-        listen=args.listen or (),
-        connect=args.connect or (),
-        base_file=args.zenoh_config,
-        dictionary_file=args.dictionary,
-        acl=acl,
-    )
-    session = open_session(zconf)
+    session = _robot_session(args)
     node = SimRobotNode(config, session)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: node.stop())

@@ -11,17 +11,14 @@ from __future__ import annotations
 import json
 import logging
 import shutil
-import signal
-import threading
 from pathlib import Path
 from typing import Any
 
 from protos.errors import InvalidInput
 from protos.jobs import JobState
 from protos.policy import CONTROL_HZ
-from services.common.artifacts import ArtifactKind, ArtifactStore
-from services.common.queue import JobContext, Worker
-from services.common.redis_server import connect
+from services.common.artifacts import ArtifactKind
+from services.common.queue import JobContext
 from services.common.settings import load_settings
 from services.trainer.config import TrainerSettings
 from services.trainer.jobs import EVAL_FILE, TrainJobs
@@ -47,7 +44,9 @@ class TrainHandler:
             return Path(payload["references"])
         s = self.jobs.settings
         cache = self.jobs.store.kind_dir(ArtifactKind.BATCHES)
-        return fetch_batch(s.prior_url, str(payload["batch_id"]), cache, s.http_timeout_s)
+        secret = s.api_read_token or s.api_token  # the prior reads its batches to either token
+        token = secret.get_secret_value() if secret is not None else None
+        return fetch_batch(s.prior_url, str(payload["batch_id"]), cache, s.http_timeout_s, token=token)
 
     def __call__(self, job: JobState, ctx: JobContext) -> dict[str, Any]:
         """Train (or resume) and export."""
@@ -167,16 +166,6 @@ class TrainHandler:
 def run_worker(threads: int | None = None, settings: TrainerSettings | None = None) -> int:
     """Serve the ``train`` stream until SIGTERM/SIGINT; returns the number of jobs run."""
     settings = settings or load_settings(TrainerSettings)
-    client = connect(settings.redis_url, settings.home)
-    jobs = TrainJobs(settings, client, ArtifactStore.from_settings(settings))
-    worker = Worker(
-        jobs.queue, TrainHandler(jobs, threads), block_ms=settings.block_ms, permanent_errors=(InvalidInput,)
+    return TrainJobs.serve(
+        settings, lambda jobs: TrainHandler(jobs, threads), permanent_errors=(InvalidInput,)
     )
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda _s, _f: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
-    logger.info("trainer worker on %s", jobs.queue.stream)
-    try:
-        return worker.run(stop_event=stop)
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)

@@ -9,6 +9,7 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -56,6 +57,16 @@ def _answers(home: Path) -> bool:
         return False
 
 
+def _status(url: str) -> int:
+    try:
+        with urllib.request.urlopen(url, timeout=5) as r:
+            return int(r.status)
+    except urllib.error.HTTPError as exc:
+        return int(exc.code)
+    except OSError:
+        return 0
+
+
 def _cli(*args: str, home: Path) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "DREAMCTL_HOME": str(home)}
     return subprocess.run(
@@ -71,6 +82,17 @@ def test_dry_run_lists_the_plan_and_bad_counts_are_refused(tmp_path: Path) -> No
     lines = {line.split()[0]: line for line in out.stdout.splitlines()}
     assert "--checkpoint" not in lines["prior-api"], "no checkpoint yet: the server starts without one"
     assert lines["prior-train-worker-1"].split()[1:] == ["dreamctl", "prior", "train-worker"]
+    # zenoh: the port follows --base-port (two stacks side by side), auth on unless --insecure
+    assert (
+        "--listen tcp/127.0.0.1:9110" in lines["gateway"]
+        and "--connect tcp/127.0.0.1:9110" in lines["sim-robot"]
+    )
+    assert "--insecure" not in lines["gateway"] + lines["sim-robot"]
+    assert not (tmp_path / "zenoh").exists()  # a dry run creates nothing
+    out = _cli("up", "--dry-run", "--insecure", "--zenoh-port", "7600", home=tmp_path)
+    lines = {line.split()[0]: line for line in out.stdout.splitlines()}
+    assert "--insecure" in lines["gateway"] and "tcp/127.0.0.1:7600" in lines["sim-robot"]
+    assert "--insecure" in lines["sim-robot"] and "WARNING" in out.stdout
     (tmp_path / "checkpoints" / "demo-prior").mkdir(parents=True)
     out = _cli("up", "--dry-run", "--prior-train-workers", "0", home=tmp_path)
     lines = {line.split()[0]: line for line in out.stdout.splitlines()}
@@ -116,6 +138,9 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
         assert "prior-api          up" in text, "a fresh home: the prior server starts with no checkpoint"
         assert {"retarget-api", "retarget-worker-1", "trainer-api", "gateway"} <= set(pids), text
         assert "NOT HEALTHY" not in text, text
+        zenoh_dir = home / "zenoh"  # made by up before anything started: auth + ACL on by default
+        assert "zenoh     auth + ACL on" in text and oct(zenoh_dir.stat().st_mode & 0o777) == "0o700"
+        assert all(oct(f.stat().st_mode & 0o777) == "0o600" for f in zenoh_dir.glob("*.json"))
 
         os.kill(pids["retarget-worker-1"], signal.SIGKILL)
         os.kill(pids["retarget-api"], signal.SIGKILL)
@@ -138,6 +163,27 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
         else:
             pytest.fail("restarted retarget-api never became healthy")
 
+        # the embedded Redis is supervised like the rest: SIGKILLed, it comes back from its AOF
+        assert "redis" in pids and "(supervised: restarted when it dies)" in text, text
+        client = connect(embedded_url(home), home)
+        client.set("up-probe", "kept")
+        t0 = time.monotonic()
+        os.kill(pids["redis"], signal.SIGKILL)
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if (m := _STARTED.search(line)) and m.group(1) == "redis":
+                break
+        assert "redis exited with code -9" in "".join(lines)
+        for _ in range(300):
+            if _answers(home) and _status(f"http://127.0.0.1:{base}/v1/datasets") == 200:
+                break
+            time.sleep(0.1)
+        else:
+            pytest.fail("the APIs did not recover after the embedded Redis was killed")
+        print(f"FIGURE up: redis SIGKILL -> API answers again in {time.monotonic() - t0:.2f} s")
+        assert client.get("up-probe") == b"kept", "nothing acknowledged is lost"
+
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=60) == 0
         children = [*restarted.values(), pids["gateway"], pids["trainer-api"]]
@@ -151,3 +197,37 @@ def test_up_restarts_a_killed_service_and_stops_everything_on_sigint(tmp_path: P
         if proc.poll() is None:
             proc.kill()
         stop_embedded(home)
+
+
+def test_a_supervisor_polled_alongside_restarts_its_child_while_the_services_start(tmp_path: Path) -> None:
+    """``up``'s Redis is a separate supervisor: a Redis that dies while the APIs are still coming up
+    must be restarted then, not after the (up to 120 s) start-up wait."""
+    import os
+    import signal as sig
+    import time
+
+    from services.cli.supervisor import ServiceSpec, Supervisor, SupervisorOptions
+
+    fast = SupervisorOptions(backoff_s=0.2, poll_s=0.05)
+    redis_like = Supervisor(
+        [ServiceSpec("store", ("sleep",), command=("sleep", "60"))], tmp_path / "a", options=fast
+    )
+    never_up = Supervisor(
+        [ServiceSpec("api", ("sleep",), url="http://127.0.0.1:9/", command=("sleep", "60"))],
+        tmp_path / "b",
+        options=fast,
+    )
+    redis_like.start()
+    never_up.start()
+    try:
+        first = redis_like.states()["store"].pid
+        assert first is not None
+        os.kill(first, sig.SIGKILL)
+        t0 = time.monotonic()
+        late = never_up.wait_healthy(timeout_s=2.0, also_poll=(redis_like,))
+        assert late == ["api"] and time.monotonic() - t0 >= 1.9
+        store = redis_like.states()["store"]
+        assert store.restarts >= 1 and store.pid not in (None, first)
+    finally:
+        redis_like.stop()
+        never_up.stop()

@@ -23,13 +23,15 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from protos.api_prior import decode_page_npz
 from protos.jobs import JobStatus
 from protos.trajectory import RobotTrajectory
 from services.common.queue import Worker
 from services.common.redis_server import ensure_embedded, stop_embedded
-from services.prior.app import create_app
-from services.prior.batches import work_dir
-from services.prior.worker import BatchHandler
+from services.prior.api.app import create_app
+from services.prior.batches.jobs import work_dir
+from services.prior.batches.worker import BatchHandler
+from tests.api_checks import forbid_server_paths
 from tests.prior.server_env import JAX_TEST_CACHE, settings_for
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -52,7 +54,7 @@ def env(tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> Iter
 @pytest.fixture
 def client(env: dict[str, Any]) -> Iterator[TestClient]:
     with TestClient(create_app(settings_for(env["home"], "tiny", claim_idle_ms=1500))) as c:
-        yield c
+        yield forbid_server_paths(c, env["home"])
 
 
 def _drain(client: TestClient, max_runs: int = 3) -> None:
@@ -95,14 +97,14 @@ def test_batch_through_the_api_with_an_in_process_worker(client: TestClient) -> 
     last = client.get(f"/v1/batches/{bid}/trajectories", params={"offset": 2}).json()
     assert last["next_offset"] is None and [i["index"] for i in last["items"]] == [2]
 
-    z = np.load(
-        io.BytesIO(
-            client.get(f"/v1/batches/{bid}/trajectories", headers={"Accept": "application/x-npz"}).content
-        )
-    )
+    raw = client.get(f"/v1/batches/{bid}/trajectories", headers={"Accept": "application/x-npz"}).content
+    z = np.load(io.BytesIO(raw))
     assert str(z["schema"]) == "dreamctl.prior_batch_page/1" and z["joint_pos"].shape == (3, 48, 29)
     np.testing.assert_allclose(z["joint_pos"][0], item["trajectory"]["joint_pos"], atol=1e-12)
     assert json.loads(str(z["page"]))["total"] == 3
+    info, trajs = decode_page_npz(raw)  # what the trainer reads: typed by protos
+    assert (info.batch, info.total, info.next_offset) == (bid, 3, None) and len(trajs) == 3
+    assert trajs[0].meta["task"]["task"] == "drawer_open" and trajs[0].source == "prior batch item 0"
 
     # the artifact the trainer pulls: manifest + RobotTrajectory files, immutable
     home = Path(client.app.state.settings.home)  # type: ignore[attr-defined]
@@ -250,7 +252,7 @@ def test_batch_id_follows_the_request_the_model_and_the_template(monkeypatch: py
 
     from protos.api_prior import CreateBatchRequest
     from services.prior import tasks as task_registry
-    from services.prior.batches import batch_id
+    from services.prior.batches.jobs import batch_id
 
     req = CreateBatchRequest(task="punch", count=2, seed=0)
     first = batch_id(req, "m")

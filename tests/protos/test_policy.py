@@ -7,20 +7,19 @@ import numpy as np
 import pytest
 import torch
 
+from protos.api_gateway import PolicyLoadRequest
 from protos.embodiment import DOF27_JOINT_INDICES, JOINT_NAMES, g1
 from protos.errors import InvalidInput
 from protos.policy import (
     OBSERVATION_TERMS,
     SCHEMA,
     ObsTerm,
-    PolicyLoadRequest,
     PolicyMetadata,
-    build_rsl_rl_actor,
     check_against_robot,
     default_metadata,
-    export_rsl_rl_actor,
     metadata_path_for,
 )
+from services.common.policy_export import build_rsl_rl_actor, export_rsl_rl_actor
 
 
 @pytest.fixture
