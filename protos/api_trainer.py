@@ -9,7 +9,14 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from protos.jobs import JobStatus
 from protos.tasks import TASK_NAMES
 
-__all__ = ["CurvePoint", "TrainCurve", "TrainJobRequest", "TrainJobStatus"]
+__all__ = [
+    "DEVICE_PATTERN",
+    "CurvePoint",
+    "PhysicsBackendName",
+    "TrainCurve",
+    "TrainJobRequest",
+    "TrainJobStatus",
+]
 
 _ID = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
 MAX_LEAD_S = 30.0
@@ -17,6 +24,10 @@ MAX_LEAD_S = 30.0
 TrainerTaskName = Literal[(*TASK_NAMES, "none")]  # type: ignore[valid-type]
 """A trainer task: one of ``protos.tasks.TASK_NAMES`` or ``none`` (an enum in the schema)."""
 LeadS = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=MAX_LEAD_S)]
+PhysicsBackendName = Literal["mujoco", "mjx", "warp"]
+"""The trainer env's physics backends (``services.trainer.physics``), default first."""
+DEVICE_PATTERN = r"^(cpu|cuda(:\d+)?)$"
+"""A torch device string the trainer takes: ``cpu``, ``cuda`` or ``cuda:<index>``."""
 
 
 class TrainJobRequest(BaseModel):
@@ -53,6 +64,12 @@ class TrainJobRequest(BaseModel):
     """Evaluation episodes start this long before t_g (default: at the clip's first frame)."""
     video: bool = False
     """With an evaluation, render its first environment's episode (``GET /v1/jobs/{id}/video``)."""
+    backend: PhysicsBackendName = "mujoco"
+    """Physics backend: ``mujoco`` (MuJoCo C on CPU threads), ``mjx`` (MuJoCo's JAX port) or
+    ``warp`` (MuJoCo Warp); the server refuses one it cannot run (422 naming ``backend``)."""
+    device: str = Field(default="cpu", pattern=DEVICE_PATTERN)
+    """Where torch (and ``mjx``'s physics) runs: ``cpu``, ``cuda`` or ``cuda:<index>``; the server
+    refuses a CUDA device its torch lacks (422 naming ``device``)."""
 
     @field_validator("goal_lead_s")
     @classmethod
