@@ -17,6 +17,7 @@ NAMES=(
   # MuJoCo, MJX and rsl-rl for the trainer's backends (services.trainer)
   mujoco mujoco-core mujoco-mjx trimesh etils absl-py glfw
   rsl-rl-lib tensordict cloudpickle pyvers GitPython gitdb smmap packaging
+  tensorboard protobuf  # rsl-rl imports torch.utils.tensorboard at import time
 )
 pins=()
 for name in "${NAMES[@]}"; do
@@ -53,7 +54,11 @@ with zipfile.ZipFile(wheel) as src, zipfile.ZipFile(sys.argv[2], "w", zipfile.ZI
             dst.writestr(info, src.read(info))
 PYEOF
 rm -rf "$tmp"
+# One G1 reference clip for the trainer's figures (from the demo data: scripts/install.sh fetches it).
+clip="${DREAMCTL_HOME:-$HOME/.dreamctl}/data/demo/g1/whole_body_tracking/sub3_largebox_003_mj.npz"
+if [ ! -f "$clip" ]; then "$PY" -m services.cli data fetch-demo > /dev/null; fi
+cp "$clip" "$OUT/reference.npz"
 total=$(du -sm "$OUT" | cut -f1)
-ls -la "$OUT/wheels" "$OUT/g1_assets.zip" | awk '{print $5, $9}'
+ls -la "$OUT/wheels" "$OUT/g1_assets.zip" "$OUT/reference.npz" | awk '{print $5, $9}'
 echo "fetch_gpu_wheels: $OUT is ${total} MiB (budget ${BUDGET_MB} MiB)"
 if [ "$total" -gt "$BUDGET_MB" ]; then echo "fetch_gpu_wheels: over budget" >&2; exit 1; fi

@@ -12,8 +12,6 @@ import sys
 import time
 from pathlib import Path
 
-import httpx
-
 from protos.errors import InvalidInput
 
 __all__ = ["register"]
@@ -80,6 +78,8 @@ def _urls(args: argparse.Namespace) -> dict[str, str]:
 
 def _healthy(urls: dict[str, str]) -> list[str]:
     """The services that do not answer ``/healthz`` with 200."""
+    import httpx  # the CLI's registration stays light (dreamctl on a machine with torch only)
+
     down = []
     for name, url in urls.items():
         try:
