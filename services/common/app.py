@@ -98,6 +98,7 @@ __all__ = [
     "Readiness",
     "RequireToken",
     "SettingsDep",
+    "add_job_routes",
     "create_app",
     "error_response",
     "get_metrics_registry",
@@ -441,3 +442,79 @@ def create_app(
     app.add_middleware(CatchAllMiddleware)
     app.add_middleware(MetricsMiddleware, fastapi_app=app, registry=registry)
     return app
+
+
+def add_job_routes(
+    router: APIRouter,
+    path: str,
+    service: Callable[..., Any],
+    status_model: type,
+    noun: str,
+    tags: Sequence[str] | None = None,
+) -> None:
+    """``GET path/{job_id}`` (status) and ``DELETE path/{job_id}`` (cancel) of a job service.
+
+    The two routes every queued-job resource has, written once: ``service`` is the dependency
+    giving a ``queue.JobService`` with ``status(job_id)`` and ``cancel(job_id)`` (both raise
+    ``KeyError`` for an unknown id → 404 ``not_found`` naming ``job_id``); ``status_model`` is the
+    response model.
+
+    Args:
+        router: Where to add them.
+        path: The collection path, e.g. ``/trainings`` ("" for a router already prefixed).
+        service: The FastAPI dependency callable returning the service.
+        status_model: Response model of both routes.
+        noun: What a job is called in messages and docs ("training", "training job").
+        tags: OpenAPI tags.
+    """
+    from fastapi import HTTPException as RouteError  # a dict detail, as the services' routes raise
+
+    missing: dict[int | str, dict[str, Any]] = {404: {"model": ErrorBody, "description": f"No such {noun}"}}
+
+    def not_found(job_id: str) -> RouteError:
+        return RouteError(404, {"message": f"no {noun} {job_id!r}", "code": "not_found", "field": "job_id"})
+
+    def get_status(job_id: str, svc: Any) -> Any:
+        try:
+            return svc.status(job_id)
+        except KeyError:
+            raise not_found(job_id) from None
+
+    def cancel(job_id: str, svc: Any) -> Any:
+        try:
+            svc.cancel(job_id)
+            return svc.status(job_id)
+        except KeyError:
+            raise not_found(job_id) from None
+
+    params = [
+        inspect.Parameter("job_id", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=ArtifactIdPath),
+        inspect.Parameter(
+            "svc", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=Annotated[Any, Depends(service)]
+        ),
+    ]
+    for fn, doc in (
+        (get_status, f"Status of a {noun}."),
+        (cancel, f"Cancel a queued or running {noun} (its worker checkpoints and stops)."),
+    ):
+        fn.__signature__ = inspect.Signature(params, return_annotation=status_model)  # type: ignore[attr-defined]
+        fn.__doc__ = doc
+    route = f"{path}/{{job_id}}"
+    router.add_api_route(
+        route,
+        get_status,
+        methods=["GET"],
+        response_model=status_model,
+        responses=missing,
+        tags=list(tags or ()),
+        name=f"get_{noun.replace(' ', '_')}",
+    )
+    router.add_api_route(
+        route,
+        cancel,
+        methods=["DELETE"],
+        response_model=status_model,
+        responses=missing,
+        tags=list(tags or ()),
+        name=f"cancel_{noun.replace(' ', '_')}",
+    )

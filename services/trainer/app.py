@@ -14,7 +14,7 @@ from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, 
 
 from protos.api import ErrorBody
 from protos.api_trainer import TrainCurve, TrainJobRequest, TrainJobStatus
-from services.common.app import ArtifactIdPath, settings_dependency, store_service
+from services.common.app import ArtifactIdPath, add_job_routes, settings_dependency, store_service
 from services.common.app import create_app as create_service_app
 from services.common.redis_server import connect
 from services.common.settings import load_settings
@@ -57,13 +57,7 @@ def submit_job(body: TrainJobRequest, jobs: JobsDep) -> TrainJobStatus:
     return jobs.status(jobs.submit(body))
 
 
-@router.get("/{job_id}", response_model=TrainJobStatus, responses=_NOT_FOUND)
-def get_job(job_id: ArtifactIdPath, jobs: JobsDep) -> TrainJobStatus:
-    """Status, iteration, reward and success ratio of a job."""
-    try:
-        return jobs.status(job_id)
-    except KeyError:
-        raise _missing(job_id) from None
+add_job_routes(router, "", get_jobs, TrainJobStatus, "training job")
 
 
 @router.get(
@@ -112,16 +106,6 @@ def download_video(job_id: ArtifactIdPath, jobs: JobsDep) -> Response:
             409, {"message": f"job {job_id!r} has no rollout video", "code": "conflict", "field": "job_id"}
         )
     return Response(path.read_bytes(), media_type="image/gif")
-
-
-@router.delete("/{job_id}", response_model=TrainJobStatus, responses=_NOT_FOUND)
-def cancel_job(job_id: ArtifactIdPath, jobs: JobsDep) -> TrainJobStatus:
-    """Cancel a queued or running job."""
-    try:
-        jobs.cancel(job_id)
-        return jobs.status(job_id)
-    except KeyError:
-        raise _missing(job_id) from None
 
 
 def create_app(settings: TrainerSettings | None = None) -> FastAPI:

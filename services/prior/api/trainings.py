@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter, HTTPException, Response
 
 from protos.api import ErrorBody
@@ -11,23 +9,14 @@ from protos.api_prior import (
     PriorTrainRequest,
     PriorTrainStatus,
 )
-from services.common.app import ArtifactIdPath
-from services.prior.api.deps import TrainingsDep
+from services.common.app import add_job_routes
+from services.prior.api.deps import TrainingsDep, get_trainings
 from services.prior.training.jobs import TrainingConflict
 
 __all__ = ["router"]
 
 
 router = APIRouter()
-
-
-_TRAINING_NOT_FOUND: dict[int | str, dict[str, Any]] = {
-    404: {"model": ErrorBody, "description": "No such training"}
-}
-
-
-def _no_training(job_id: str) -> HTTPException:
-    return HTTPException(404, {"message": f"no training {job_id!r}", "code": "not_found", "field": "job_id"})
 
 
 @router.post(
@@ -51,24 +40,4 @@ def create_training(body: PriorTrainRequest, service: TrainingsDep, response: Re
     return service.status(job_id)
 
 
-@router.get(
-    "/trainings/{job_id}", response_model=PriorTrainStatus, tags=["trainings"], responses=_TRAINING_NOT_FOUND
-)
-def get_training(job_id: ArtifactIdPath, service: TrainingsDep) -> PriorTrainStatus:
-    """Status, step, latest loss and the (subsampled) loss curve of a training."""
-    try:
-        return service.status(job_id)
-    except KeyError:
-        raise _no_training(job_id) from None
-
-
-@router.delete(
-    "/trainings/{job_id}", response_model=PriorTrainStatus, tags=["trainings"], responses=_TRAINING_NOT_FOUND
-)
-def cancel_training(job_id: ArtifactIdPath, service: TrainingsDep) -> PriorTrainStatus:
-    """Cancel a queued or running training (its worker saves a checkpoint and stops)."""
-    try:
-        service.cancel(job_id)
-        return service.status(job_id)
-    except KeyError:
-        raise _no_training(job_id) from None
+add_job_routes(router, "/trainings", get_trainings, PriorTrainStatus, "training", tags=["trainings"])
