@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -133,12 +134,20 @@ def train(
         mixed_precision: bf16 autocast for the transformer's forward (loss and optimiser float32).
         text_encoder: Encoder to use instead of ``config.text_encoder``'s (benchmarks without the
             MiniLM weights); anything with ``dim`` and ``__call__(texts) -> (B, dim)``.
+
+    Under ``torchrun`` (``WORLD_SIZE`` > 1) this is data-parallel training: every rank draws its
+    own batches, gradients are averaged (``DistributedDataParallel``), rank 0 writes checkpoints
+    and scalars; ``config.batch_size`` is per rank.
     """
-    dev = torch_device(device)
+    rank, world, dev = _distributed(torch_device(device))
+    if world > 1 and on_step is not None:
+        raise ValueError(
+            "a step hook (train worker) is for single-process training; run torchrun without one"
+        )
     if config.threads:
         torch.set_num_threads(config.threads)
-    torch.manual_seed(config.seed)
-    gen = torch.Generator().manual_seed(config.seed)
+    torch.manual_seed(config.seed)  # the same initial weights on every rank (DDP also broadcasts rank 0's)
+    gen = torch.Generator().manual_seed(config.seed + _RANK_SEED_STRIDE * rank)  # each rank its own draws
     sched = CosineSchedule(ScheduleConfig())
     encoder = text_encoder or get_text_encoder(config.text_encoder)
     mcfg = model_config or PRESETS[config.model]
@@ -163,13 +172,25 @@ def train(
         ema = copy.deepcopy(model).eval()
         if ck is not None and ck.ema is not None:
             ema.load_state_dict(ck.ema)
-    sampler = MixtureSampler(datasets, weights, mean, std, seed=config.seed + step, min_crop=config.min_crop)
+    sampler = MixtureSampler(
+        datasets,
+        weights,
+        mean,
+        std,
+        seed=config.seed + step + _RANK_SEED_STRIDE * rank,
+        min_crop=config.min_crop,
+    )
+    net: torch.nn.Module = model
+    if world > 1:  # gradients all-reduced (averaged) across ranks at every step
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
     mean_t, std_t = torch.as_tensor(mean), torch.as_tensor(std)
     writer = None
     try:
         from torch.utils.tensorboard import SummaryWriter
 
-        writer = SummaryWriter(str(out / "tb"))
+        writer = SummaryWriter(str(out / "tb")) if rank == 0 else None
     except ImportError:  # pragma: no cover - tensorboard is a dependency
         log.warning("tensorboard not available; no scalars written")
     losses: list[float] = []
@@ -178,7 +199,9 @@ def train(
         "datasets": {k: len(v) for k, v in datasets.items()},
         "weights": weights,
     }
-    bar = tqdm(total=config.steps, initial=step, desc="prior train", disable=not progress, unit="step")
+    bar = tqdm(
+        total=config.steps, initial=step, desc="prior train", disable=not progress or rank != 0, unit="step"
+    )
     model.train()
     t0 = time.perf_counter()
     stopped = False
@@ -193,7 +216,7 @@ def train(
         hint, hmask = sample_hints(raw, batch.frame_mask, gen, config.hint_none_prob)
         x0, fmask = batch.x0.to(dev), batch.frame_mask.to(dev)
         with autocast(dev, mixed_precision):
-            pred = model(
+            pred = net(
                 xt.to(dev),
                 sched.timesteps[t_idx].to(dev),
                 encoder(batch.texts).to(dev),
@@ -222,7 +245,8 @@ def train(
                 writer.add_scalar("train/loss", recent, step)
                 writer.add_scalar("train/steps_per_s", step / (time.perf_counter() - t0), step)
         action = on_step(step, losses[-1]) if on_step is not None else None
-        if step % config.checkpoint_every == 0 or step == config.steps or action is not None:
+        due = step % config.checkpoint_every == 0 or step == config.steps or action is not None
+        if due and rank == 0:  # one writer; every rank holds the same weights
             save_checkpoint(
                 out,
                 model,
@@ -241,8 +265,36 @@ def train(
     bar.close()
     if writer is not None:
         writer.close()
-    if not (out / "config.json").is_file():  # resumed at or past the final step
+    if rank == 0 and not (out / "config.json").is_file():  # resumed at or past the final step
         save_checkpoint(
             out, model, mean_t, std_t, sched.config, config.text_encoder, step, extra, optimizer=opt
         )
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()  # rank 0's checkpoint is on disk before any rank returns
     return TrainResult(out, step, losses, stopped)
+
+
+_RANK_SEED_STRIDE = 1_000_003
+"""Seed offset between ranks of a distributed training (data order, noise, hints, dropout)."""
+
+
+def _distributed(dev: torch.device) -> tuple[int, int, torch.device]:
+    """``(rank, world size, device)`` of this process; data parallel under ``torchrun``.
+
+    With ``WORLD_SIZE`` > 1 (``torchrun --nproc_per_node N -m services.cli prior train …``) the
+    process group is NCCL on CUDA — each rank on ``cuda:LOCAL_RANK`` — and gloo on the CPU (two
+    CPU processes work, which is how it is tested). One process: ``(0, 1, dev)``.
+    """
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, dev
+    import torch.distributed as dist
+
+    if dev.type == "cuda":
+        dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(dev)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+    return dist.get_rank(), dist.get_world_size(), dev
