@@ -24,6 +24,7 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 __all__ = [
+    "DEVICE_PATTERN",
     "ErrorBody",
     "ErrorInfo",
     "FiniteFloat",
@@ -31,6 +32,10 @@ __all__ = [
     "Health",
     "non_finite_key",
 ]
+
+DEVICE_PATTERN = r"^(cpu|cuda(:[0-9]{1,2})?)$"
+"""A torch device every service takes (settings, CLI options, request fields): ``cpu``, ``cuda``,
+``cuda:N`` (``services.common.devices.torch_device`` checks the machine has it)."""
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 """A float that must be finite: ``inf``, ``-inf`` and ``NaN`` fail validation (422 naming the field)."""

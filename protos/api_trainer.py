@@ -6,6 +6,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from protos.api import DEVICE_PATTERN
 from protos.jobs import JobStatus
 from protos.tasks import TASK_NAMES
 
@@ -26,8 +27,6 @@ TrainerTaskName = Literal[(*TASK_NAMES, "none")]  # type: ignore[valid-type]
 LeadS = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=MAX_LEAD_S)]
 PhysicsBackendName = Literal["mujoco", "mjx", "warp"]
 """The trainer env's physics backends (``services.trainer.physics``), default first."""
-DEVICE_PATTERN = r"^(cpu|cuda(:\d+)?)$"
-"""A torch device string the trainer takes: ``cpu``, ``cuda`` or ``cuda:<index>``."""
 
 
 class TrainJobRequest(BaseModel):

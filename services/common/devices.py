@@ -12,15 +12,13 @@ from __future__ import annotations
 import re
 from typing import TYPE_CHECKING
 
+from protos.api import DEVICE_PATTERN
 from protos.errors import InvalidInput
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
 
 __all__ = ["DEVICE_PATTERN", "autocast", "torch_device"]
-
-DEVICE_PATTERN = r"^(cpu|cuda(:[0-9]{1,2})?)$"
-"""Accepted device strings: ``cpu``, ``cuda``, ``cuda:N``."""
 
 
 def torch_device(spec: str, field: str = "device") -> torch.device:

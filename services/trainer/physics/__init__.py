@@ -64,13 +64,9 @@ def check_backend(backend: str, device: str) -> None:
 
         raise InvalidInput("backend", f"warp: mujoco-warp is not installed ({WARP_INSTALL})")
     if device.startswith("cuda"):
-        import torch
+        from services.common.devices import torch_device
 
-        if not torch.cuda.is_available():
-            raise InvalidInput("device", f"{device}: this torch has no CUDA (torch {torch.__version__})")
-        index = int(device.partition(":")[2] or 0)
-        if index >= torch.cuda.device_count():
-            raise InvalidInput("device", f"{device}: torch sees {torch.cuda.device_count()} GPU(s)")
+        torch_device(device, "device")  # the one check that the machine has that GPU
 
 
 def make_backend(
