@@ -33,7 +33,7 @@ __all__ = [
     "non_finite_key",
 ]
 
-DEVICE_PATTERN = r"^(cpu|cuda(:[0-9]{1,2})?)$"
+DEVICE_PATTERN = r"^(cpu|cuda(:(0|[1-9][0-9]?))?)$"
 """A torch device every service takes (settings, CLI options, request fields): ``cpu``, ``cuda``,
 ``cuda:N`` (``services.common.devices.torch_device`` checks the machine has it)."""
 

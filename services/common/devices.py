@@ -36,7 +36,10 @@ def torch_device(spec: str, field: str = "device") -> torch.device:
 
     if not isinstance(spec, str) or not re.match(DEVICE_PATTERN, spec):
         raise InvalidInput(field, f"expected cpu, cuda or cuda:N, got {spec!r}")
-    device = torch.device(spec)
+    try:
+        device = torch.device(spec)
+    except RuntimeError as exc:  # a form the pattern admits but torch does not
+        raise InvalidInput(field, f"not a torch device: {spec!r} ({exc})") from None
     if device.type == "cuda":
         if not torch.cuda.is_available():
             raise InvalidInput(

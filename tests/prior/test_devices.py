@@ -29,7 +29,7 @@ NO_CUDA = not torch.cuda.is_available()
 
 def test_device_names_are_checked_before_use() -> None:
     assert torch_device("cpu") == torch.device("cpu")
-    for bad in ("gpu", "cuda:x", "CPU", "", "cuda:123"):
+    for bad in ("gpu", "cuda:x", "CPU", "", "cuda:123", "cuda:00"):
         with pytest.raises(InvalidInput) as err:
             torch_device(bad, "--device")
         assert err.value.field == "--device"
