@@ -57,6 +57,12 @@ class TrainJobRequest(BaseModel):
     are failure-adaptive over the whole clip)."""
     goal_lead_s: tuple[LeadS, LeadS] | None = None
     """(lo, hi) lead of those starts before t_g, s (default: the env's, 0.7–2.5)."""
+    push_ramp_steps: int | None = Field(default=None, ge=0, le=10_000_000)
+    """Push curriculum: policy steps per env over which pushes grow from 0 to the task's velocity
+    (default: the env's, 0: full pushes from the start; the evaluation always pushes fully)."""
+    root_cutoff_hz: float | None = Field(default=None, gt=0.0, le=100.0, allow_inf_nan=False)
+    """Low-pass cutoff of the references' pelvis position and orientation, Hz (default: the
+    joints' 8 Hz; 2 Hz calms the prior's pelvis wobble, docs/trainer.md)."""
     eval_envs: int = Field(default=0, ge=0, le=1000)
     """After export, evaluate over this many randomised environments (0: no evaluation)."""
     eval_start_lead_s: float | None = Field(default=None, gt=0.0, le=MAX_LEAD_S)

@@ -67,6 +67,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="low-pass of the references' root, Hz (default: the joints' 8 Hz)",
     )
     tr.add_argument(
+        "--desired-kl",
+        type=float,
+        default=None,
+        help="PPO's adaptive-learning-rate KL target (default: PPOConfig's 0.01)",
+    )
+    tr.add_argument(
         "--init-noise-std", type=float, default=None, help="initial action std (default: RunnerConfig's)"
     )
     tr.add_argument(
@@ -86,7 +92,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--goal-focus",
         type=float,
         default=None,
-        help="fraction of episodes started shortly before t_g (default 0.5; 1 = only those)",
+        help="fraction of episodes started shortly before t_g (default: EnvConfig's; 1 = only those)",
+    )
+    tr.add_argument(
+        "--push-ramp-steps",
+        type=int,
+        default=None,
+        help="push curriculum: policy steps per env over which pushes grow from 0 to full "
+        "(default: EnvConfig's; 0 = full pushes from the start)",
     )
     tr.add_argument(
         "--goal-lead-s",
@@ -106,6 +119,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--num-envs", type=int, default=100, help="environments = episodes (default 100)")
     ev.add_argument("--threads", type=int, default=2)
     ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument(
+        "--root-cutoff-hz",
+        type=float,
+        default=None,
+        help="low-pass of the references' root, Hz (default: the training run's, from the policy metadata)",
+    )
     ev.add_argument("--out", type=Path, default=None, help="write the JSON result here too")
     ev.add_argument(
         "--start-lead-s",
@@ -155,6 +174,8 @@ def _goal_sampling(args: argparse.Namespace) -> dict[str, Any]:
         out["goal_focus"] = args.goal_focus
     if args.goal_lead_s is not None:
         out["goal_lead_s"] = tuple(args.goal_lead_s)
+    if getattr(args, "push_ramp_steps", None) is not None:
+        out["push_ramp_steps"] = args.push_ramp_steps
     return out
 
 
@@ -171,7 +192,14 @@ def _train(args: argparse.Namespace) -> int:
 
     from services.trainer.env import EnvConfig
     from services.trainer.export import export_policy
-    from services.trainer.train import ActorCriticConfig, Progress, RunnerConfig, train
+    from services.trainer.train import (
+        ActorCriticConfig,
+        PPOConfig,
+        Progress,
+        RunnerConfig,
+        rank_and_world,
+        train,
+    )
 
     torch.set_num_threads(1)
     env_cfg = EnvConfig(
@@ -186,11 +214,17 @@ def _train(args: argparse.Namespace) -> int:
         if not args.init_noise_std > 0:
             raise InvalidInput("init_noise_std", f"must be > 0, got {args.init_noise_std}")
         model = replace(model, init_noise_std=args.init_noise_std)
+    ppo = PPOConfig()
+    if args.desired_kl is not None:
+        if not 0.0 < args.desired_kl <= 1.0:
+            raise InvalidInput("desired_kl", f"must be in (0, 1], got {args.desired_kl}")
+        ppo = replace(ppo, desired_kl=args.desired_kl)
     runner_cfg = RunnerConfig(
         num_steps_per_env=_positive("steps_per_env", args.steps_per_env),
         save_interval=_positive("save_interval", args.save_interval),
         seed=args.seed,
         model=model,
+        ppo=ppo,
     )
 
     def report(p: Progress) -> None:
@@ -213,7 +247,16 @@ def _train(args: argparse.Namespace) -> int:
         on_progress=report,
         time_limit_s=limit,
     )
-    meta = {"iterations": iterations, "num_envs": num_envs, "references": str(args.references)}
+    rank, world = rank_and_world()
+    if rank != 0:  # under torchrun rank 0 exports
+        return 0
+    meta = {
+        "iterations": iterations,
+        "num_envs": num_envs,
+        "ranks": world,
+        "references": str(args.references),
+        "root_cutoff_hz": args.root_cutoff_hz,
+    }
     paths = export_policy(
         runner.alg.get_policy(),
         task,
@@ -234,7 +277,15 @@ def _eval(args: argparse.Namespace) -> int:
     num_envs = _positive("num_envs", args.num_envs)
     if not args.policy.is_dir():
         raise InvalidInput("policy", f"{args.policy} is not a policy directory")
-    bank = _bank(args.references)
+    root_hz = args.root_cutoff_hz
+    if root_hz is None:  # the training run's, recorded in the export
+        from protos.policy import METADATA_FILES, PolicyMetadata
+
+        meta_path = args.policy / METADATA_FILES["torchscript"]
+        if meta_path.is_file():
+            recorded = PolicyMetadata.load(meta_path).meta.get("root_cutoff_hz")
+            root_hz = None if recorded is None else float(recorded)
+    bank = _bank(args.references, root_hz)
     import torch
 
     from services.trainer.env import EnvConfig

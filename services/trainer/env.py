@@ -127,6 +127,10 @@ class EnvConfig:
     clip already reach t_g, and the clock must be learnt from every phase."""
     goal_lead_s: tuple[float, float] = (0.7, 2.5)
     """Range of the lead before t_g of a goal-focused start, s (uniform)."""
+    push_ramp_steps: int = 0
+    """Push curriculum: over the first this many policy steps of every env (its ``curriculum_step``)
+    the pushes' velocity grows linearly from 0 to the task's ``push_velocity`` — balance is learnt
+    before it is tested. 0 = full pushes from the start (the evaluation's)."""
 
     def __post_init__(self) -> None:
         """Reject settings that cannot be sampled or run.
@@ -140,6 +144,8 @@ class EnvConfig:
         lo, hi = self.goal_lead_s
         if not 0.0 < lo <= hi:
             raise InvalidInput("goal_lead_s", f"must be 0 < lo <= hi, got ({lo}, {hi})")
+        if self.push_ramp_steps < 0:
+            raise InvalidInput("push_ramp_steps", f"must be >= 0, got {self.push_ramp_steps}")
         from services.trainer.physics import check_backend
 
         check_backend(self.backend, self.device)
@@ -267,6 +273,9 @@ class G1TrackingEnv(VecEnv):
         self.first_outcome = np.full((n, 4), np.nan)
         """Per env, its first episode's (success, control error m, terminated early, strict
         success) (evaluation)."""
+        self.curriculum_step = 0
+        """Policy steps every env has taken since training began (the push curriculum's clock;
+        ``train`` sets it when it resumes a run)."""
         self.stats: dict[str, float] = self.empty_stats()
         """Running counts over finished episodes (the trainer reads and clears them per iteration)."""
         self._reset(np.arange(n))
@@ -312,6 +321,7 @@ class G1TrackingEnv(VecEnv):
         self._last_target = target
         self.frame += 1
         self.episode_length_buf += 1
+        self.curriculum_step += 1
         view = self.view()
         terminated = self._terminated(view)
         view = replace(view, terminated=torch.from_numpy(terminated))
@@ -604,13 +614,18 @@ class G1TrackingEnv(VecEnv):
         )
         m.body_ipos[self._torso] = self._base_ipos[self._torso] + self.rng.uniform(-1, 1, 3) * dr.com_offset_m
 
+    def push_scale(self) -> float:
+        """Share of the task's push velocity the pushes have now (the curriculum, 1 without one)."""
+        ramp = self.env_cfg.push_ramp_steps
+        return 1.0 if ramp <= 0 else min(1.0, self.curriculum_step / ramp)
+
     def _push(self) -> None:
         if not self.env_cfg.randomize:
             return
         self.push_timer -= 1.0 / self.hz
         due = np.flatnonzero(self.push_timer <= 0.0)
         if due.size:
-            v = self.task.domain.push_velocity
+            v = self.task.domain.push_velocity * self.push_scale()
             self.state[due, self._qvel0 : self._qvel0 + 2] += self.rng.uniform(-v, v, (due.size, 2))
             lo, hi = self.task.domain.push_interval_s
             self.push_timer[due] = self.rng.uniform(lo, hi, due.size)

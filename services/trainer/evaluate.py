@@ -101,7 +101,9 @@ def evaluate_policy(
         raise InvalidInput(
             "start_lead_s", f"needs a task with an interaction time and a value > 0 ({task.name})"
         )
-    cfg = replace(env_cfg or EnvConfig(), adaptive_sampling=False, randomize=True, mode=mode)
+    cfg = replace(
+        env_cfg or EnvConfig(), adaptive_sampling=False, randomize=True, mode=mode, push_ramp_steps=0
+    )
     module = torch.jit.load(str(policy_dir / meta.policy_file), map_location=cfg.device).eval()
     if start_lead_s is not None:
         cfg = replace(cfg, adaptive_sampling=True, goal_focus=1.0, goal_lead_s=(start_lead_s, start_lead_s))

@@ -62,12 +62,19 @@ class TrainHandler:
         p, s = job.payload, self.jobs.settings
         task = make_task(str(p.get("task")))
         iterations = int(p["iterations"])
-        bank = ReferenceBank.from_trajectories(load_trajectories(self.references(p)), CONTROL_HZ)
+        root_hz = p.get("root_cutoff_hz")
+        bank = ReferenceBank.from_trajectories(
+            load_trajectories(self.references(p)),
+            CONTROL_HZ,
+            root_cutoff_hz=None if root_hz is None else float(root_hz),
+        )
         goal: dict[str, Any] = {}
         if p.get("goal_focus") is not None:
             goal["goal_focus"] = float(p["goal_focus"])
         if p.get("goal_lead_s") is not None:
             goal["goal_lead_s"] = (float(p["goal_lead_s"][0]), float(p["goal_lead_s"][1]))
+        if p.get("push_ramp_steps") is not None:
+            goal["push_ramp_steps"] = int(p["push_ramp_steps"])
         env_cfg = EnvConfig(
             threads=self.threads,
             mode=p.get("mode", "autonomous"),

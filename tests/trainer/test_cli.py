@@ -14,9 +14,12 @@ def test_train_then_eval(reference_dir: Path, tmp_path: Path, capsys: pytest.Cap
     run = tmp_path / "run"
     args = ["trainer", "train", "--task", "punch", "--references", str(reference_dir), "--iterations", "1"]
     args += ["--num-envs", "4", "--steps-per-env", "4", "--threads", "1", "--out", str(run)]
+    args += ["--root-cutoff-hz", "3", "--push-ramp-steps", "100", "--desired-kl", "0.02"]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert Path(out["policy"]["onnx"]).is_file() and not (run / "policy" / "reference.npz").exists()
+    meta = json.loads(Path(out["policy"]["torchscript"]).read_text())["meta"]
+    assert meta["root_cutoff_hz"] == 3.0 and meta["ranks"] == 1  # what eval reads back
     result = tmp_path / "eval.json"
     args = ["trainer", "eval", "--task", "punch", "--policy", str(run / "policy"), "--references"]
     args += [str(reference_dir), "--num-envs", "4", "--threads", "1", "--out", str(result)]
@@ -52,6 +55,9 @@ def test_train_then_eval(reference_dir: Path, tmp_path: Path, capsys: pytest.Cap
         (["--task", "punch", "--num-envs", "0"], "num_envs"),
         (["--task", "punch", "--backend", "bullet"], "backend"),
         (["--task", "punch", "--device", "tpu"], "device"),
+        (["--task", "punch", "--desired-kl", "0"], "desired_kl"),
+        (["--task", "punch", "--push-ramp-steps", "-1"], "push_ramp_steps"),
+        (["--task", "punch", "--root-cutoff-hz", "0"], "root_cutoff_hz"),
     ],
 )
 def test_bad_input_exits_2_naming_the_field(

@@ -293,3 +293,34 @@ def test_autonomous_observation_is_the_gateways(bank: ReferenceBank) -> None:
             np.testing.assert_allclose(builder.build(state, src.last_action[i]), obs[i], rtol=1e-5, atol=1e-5)
     finally:
         env.close()
+
+
+def test_push_curriculum_ramps_and_the_evaluation_pushes_fully(bank: ReferenceBank) -> None:
+    """Pushes grow from 0 to the task's velocity over ``push_ramp_steps``; 0 = full at once."""
+    task = make_task("punch")
+    env = G1TrackingEnv(task, bank, 8, EnvConfig(push_ramp_steps=100))
+    try:
+        assert env.push_scale() == 0.0
+        env.push_timer[:] = 0.0  # every env is due now: a push of velocity 0 changes nothing
+        before = env.state[:, env._qvel0 : env._qvel0 + 2].copy()
+        env._push()
+        assert np.array_equal(env.state[:, env._qvel0 : env._qvel0 + 2], before)
+        for _ in range(50):
+            env.step(torch.zeros(8, 29))
+        assert env.push_scale() == pytest.approx(0.5)
+        env.curriculum_step = 10_000
+        assert env.push_scale() == 1.0
+        env.push_timer[:] = 0.0
+        before = env.state[:, env._qvel0 : env._qvel0 + 2].copy()
+        env._push()
+        kick = env.state[:, env._qvel0 : env._qvel0 + 2] - before
+        assert np.abs(kick).max() > 0.05 and np.abs(kick).max() <= task.domain.push_velocity
+    finally:
+        env.close()
+    full = G1TrackingEnv(task, bank, 2, EnvConfig())
+    try:
+        assert full.push_scale() == 1.0
+    finally:
+        full.close()
+    with pytest.raises(InvalidInput, match="push_ramp_steps"):
+        EnvConfig(push_ramp_steps=-1)
