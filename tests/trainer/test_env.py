@@ -18,6 +18,7 @@ from services.robot_gateway.observations import ObservationBuilder
 from services.trainer.env import EnvConfig, G1TrackingEnv
 from services.trainer.export import policy_metadata
 from services.trainer.references import ReferenceBank
+from services.trainer.scene import KEY_BODIES
 from services.trainer.tasks import TASKS, make_task
 
 
@@ -324,3 +325,20 @@ def test_push_curriculum_ramps_and_the_evaluation_pushes_fully(bank: ReferenceBa
         full.close()
     with pytest.raises(InvalidInput, match="push_ramp_steps"):
         EnvConfig(push_ramp_steps=-1)
+
+
+def test_the_punch_reach_kernel_is_felt_from_the_rest_pose(bank: ReferenceBank) -> None:
+    """A wrist 0.65 m from the target (the default pose's distance) still earns reach reward in
+    the window (σ 0.5 m: 0.18); at σ 0.2 m it was e⁻¹⁰ and a 26-minute run never moved the arm."""
+    task = make_task("punch")
+    env = G1TrackingEnv(task, bank, 2, EnvConfig(randomize=False))
+    try:
+        env.frame[:] = env.goal_frame  # inside the window
+        wrist = env.view().key_pos[:, KEY_BODIES.index("right_wrist_yaw_link")].numpy()
+        env.target_pos[:] = wrist + np.array([0.65, 0.0, 0.0])
+        r = task.task_reward(env.view()).numpy()
+        assert np.allclose(r, np.exp(-(0.65**2) / 0.5**2), atol=1e-6) and (r > 0.15).all()
+        env.frame[:] = env.goal_frame + 100  # outside the window: nothing
+        assert (task.task_reward(env.view()).numpy() == 0.0).all()
+    finally:
+        env.close()

@@ -2,7 +2,7 @@
 
 Reward r1 and success (appendix "Task-specific Rewards"): ``‖p_target − p_wrist‖²₂ ≤ λ`` with
 λ = 0.05 (a squared distance: the wrist within √0.05 ≈ 0.224 m), counted within ``window_s`` of
-t_g; two dense kernels ``exp(−d²/σ²)`` (σ 0.2 m and 0.05 m) in the same window shape it towards the
+t_g; two dense kernels ``exp(−d²/σ²)`` (σ 0.5 m and 0.05 m) in the same window shape it towards the
 target itself. The strict criterion reported beside it reads λ as a distance: d ≤ 0.05 m.
 The target is a non-colliding marker (the prior's template: ``services/prior/tasks/punch.py``).
 Without a task instance (a clip not generated for the task) the interaction point is the
@@ -42,8 +42,11 @@ class PunchTask(TaskConfig):
     """λ of the appendix: success when the squared wrist-to-target distance is ≤ λ, m²."""
     strict_reach_m: float = 0.05
     """The strict criterion reported beside it: the distance itself ≤ this, m."""
-    shaping_sigma_m: float = 0.2
-    """σ of the wide dense reach kernel, m (early in the window the wrist is 0.25–0.8 m away)."""
+    shaping_sigma_m: float = 0.5
+    """σ of the wide dense reach kernel, m. The wrist of a robot standing in its default pose is
+    0.6–0.7 m from the target: at σ 0.2 m the kernel there is e⁻¹⁰ (no signal — a 30-minute run
+    learnt to stand and never moved the arm, control error flat at 0.65 m); at 0.5 m it is 0.18
+    and rises to 0.85 at 0.2 m."""
     precise_sigma_m: float = 0.05
     """σ of the narrow kernel that pulls the wrist onto the target, m."""
     task_weight: float = 5.0
