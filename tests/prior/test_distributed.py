@@ -9,15 +9,12 @@ single-process one with the same seed (rank 1's gradients were averaged in).
 from __future__ import annotations
 
 import json
-import socket
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 from safetensors.torch import load_file
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.torchrun import run_script
 
 SCRIPT = """
 import json, os, sys
@@ -39,38 +36,10 @@ rank = int(os.environ.get("RANK", "0"))
 """
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _run(tmp: Path, procs: int) -> dict:
-    tmp.mkdir(parents=True, exist_ok=True)
-    script = tmp / "train_script.py"
-    script.write_text(SCRIPT)
     out = tmp / "ck"
-    if procs == 1:
-        cmd = [sys.executable, str(script), str(out)]
-    else:
-        cmd = [
-            sys.executable,
-            "-m",
-            "torch.distributed.run",
-            f"--nproc_per_node={procs}",
-            f"--master_port={_free_port()}",
-            "--master_addr=127.0.0.1",
-            str(script),
-            str(out),
-        ]
-    env = {
-        "PYTHONPATH": str(ROOT),
-        "PATH": "/usr/bin:/bin",
-        "OMP_NUM_THREADS": "1",
-        "HOME": str(tmp),
-        "DREAMCTL_HOME": str(tmp / "home"),
-    }
-    subprocess.run(cmd, cwd=tmp, env=env, check=True, timeout=300, capture_output=True)
+    done = run_script(tmp, SCRIPT, [str(out)], procs)
+    assert done.returncode == 0, done.stderr[-3000:]
     ranks = {p.stem: json.loads(p.read_text()) for p in sorted(tmp.glob("rank*.json"))}
     return {"ranks": ranks, "weights": load_file(str(out / "model.safetensors"))}
 

@@ -11,14 +11,11 @@ ranks' env steps.
 from __future__ import annotations
 
 import json
-import socket
-import subprocess
-import sys
 from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.torchrun import run_script
 
 SCRIPT = """
 import os, sys
@@ -40,34 +37,9 @@ torch.save(params, out.parent / f"rank{rank}.pt")
 """
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _run(tmp: Path, refs: Path, procs: int) -> tuple[dict[str, torch.Tensor], list[dict]]:
-    tmp.mkdir(parents=True, exist_ok=True)
-    script = tmp / "train_script.py"
-    script.write_text(SCRIPT)
     out = tmp / "run"
-    cmd = [sys.executable, str(script), str(refs), str(out)]
-    if procs > 1:
-        cmd[1:1] = [
-            "-m",
-            "torch.distributed.run",
-            f"--nproc_per_node={procs}",
-            f"--master_port={_free_port()}",
-            "--master_addr=127.0.0.1",
-        ]
-    env = {
-        "PYTHONPATH": str(ROOT),
-        "PATH": "/usr/bin:/bin",
-        "OMP_NUM_THREADS": "1",
-        "HOME": str(tmp),
-        "DREAMCTL_HOME": str(tmp / "home"),
-    }
-    done = subprocess.run(cmd, cwd=tmp, env=env, timeout=600, capture_output=True, text=True)
+    done = run_script(tmp, SCRIPT, [str(refs), str(out)], procs)
     assert done.returncode == 0, done.stderr[-3000:]
     ranks = {p.stem: torch.load(p, weights_only=True) for p in sorted(tmp.glob("rank*.pt"))}
     progress = [json.loads(x) for x in (out / "progress.jsonl").read_text().splitlines() if x.strip()]
