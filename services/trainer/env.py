@@ -417,6 +417,8 @@ class G1TrackingEnv(VecEnv):
             goal_frame=t(self.goal_frame.copy()),
             phase=t(self.phase()),
             terminated=torch.zeros(self.num_envs, dtype=torch.bool),
+            hand_state=t(self.hand_state.copy()),
+            ref_hand_state=t(np.asarray(b.hand_state[idx], dtype=np.float64)),
         )
 
     def phase(self) -> np.ndarray:

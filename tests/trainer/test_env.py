@@ -342,3 +342,69 @@ def test_the_punch_reach_kernel_is_felt_from_the_rest_pose(bank: ReferenceBank) 
         assert (task.task_reward(env.view()).numpy() == 0.0).all()
     finally:
         env.close()
+
+
+def test_hand_tracking_rewards_closure_that_follows_the_reference(bank: ReferenceBank) -> None:
+    """Pick tracks the reference's hand commands: the reward is 1 when the hands' closure is the
+    reference's and 0 when both are the opposite (without it a grasp is found only by chance)."""
+    from services.trainer.mdp import rewards as rw
+
+    task = make_task("pick")
+    assert "hand_state" in {t.name for t in task.reward_terms()}
+    env = G1TrackingEnv(task, bank, 2, EnvConfig(randomize=False))
+    try:
+        v = env.view()
+        f64 = torch.float64
+        ref = torch.tensor([[0.0, 1.0], [1.0, 0.0]], dtype=f64)
+        same = rw.hand_state(replace(v, hand_state=ref, ref_hand_state=ref))
+        opposite = rw.hand_state(replace(v, hand_state=1 - ref, ref_hand_state=ref))
+        assert torch.allclose(same, torch.ones(2, dtype=f64))
+        assert torch.allclose(opposite, torch.zeros(2, dtype=f64))
+        assert rw.hand_state(replace(v, hand_state=None)).eq(0).all()
+    finally:
+        env.close()
+
+
+def test_pick_shaping_follows_reach_and_lift_but_success_stays_the_appendixs(bank: ReferenceBank) -> None:
+    task = make_task("pick")
+    env = G1TrackingEnv(task, bank, 2, EnvConfig(randomize=False))
+    try:
+        v = env.view()
+        wrist = v.key_pos[:, KEY_BODIES.index("right_wrist_yaw_link")]
+        rest = v.object_rest_pos
+        before = v.goal_frame - 10
+        dx = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+        near = replace(v, frame=before, object_pos=wrist + 0.05 * dx)
+        far = replace(v, frame=before, object_pos=wrist + 0.6 * dx)
+        assert (task.task_reward(near) > task.task_reward(far) + 0.5).all()
+        assert not task.success(near).any()
+        after = v.goal_frame + 100  # after the window: no reach term, only the lift and r1
+        low = replace(v, frame=after, object_pos=rest + torch.tensor([0.0, 0.0, 0.02], dtype=torch.float64))
+        high = replace(v, frame=after, object_pos=rest + torch.tensor([0.0, 0.0, 0.2], dtype=torch.float64))
+        assert torch.allclose(task.task_reward(low), torch.full((2,), 0.2, dtype=torch.float64))
+        lifted = (high.object_pos[:, 2] > task.height_m).all()
+        expect = torch.full((2,), 1.0 + float(lifted), dtype=torch.float64)
+        assert torch.allclose(task.task_reward(high), expect)
+        assert (task.success(high) == lifted).all() and not task.success(low).any()
+    finally:
+        env.close()
+
+
+def test_deep_squat_height_kernel_is_dense_in_the_window(bank: ReferenceBank) -> None:
+    task = make_task("deep_squat")
+    env = G1TrackingEnv(task, bank, 2, EnvConfig(randomize=False))
+    try:
+        v = replace(env.view(), frame=env.view().goal_frame)
+        target = v.target_pos.clone()
+        at = replace(v, root_pos=target.clone())
+        off = target.clone()
+        off[:, 2] += 0.1
+        above = replace(v, root_pos=off)
+        assert torch.allclose(task.task_reward(at), torch.full((2,), 2.0, dtype=torch.float64))
+        expect = float(np.exp(-(0.1**2) / task.height_sigma_m**2))
+        assert torch.allclose(task.task_reward(above), torch.full((2,), expect, dtype=torch.float64))
+        assert not task.success(above).any()
+        outside = replace(above, frame=v.goal_frame + 100)
+        assert (task.task_reward(outside) == 0).all()
+    finally:
+        env.close()

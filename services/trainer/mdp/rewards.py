@@ -21,6 +21,7 @@ __all__ = [
     "anchor_aligned",
     "body_pos",
     "foot_slip",
+    "hand_state",
     "joint_deviation_l1",
     "joint_limits",
     "joint_pos",
@@ -137,3 +138,15 @@ def foot_slip(v: StepView, contact_height: float = 0.05) -> torch.Tensor:
 def root_planar_velocity(v: StepView) -> torch.Tensor:
     """|v_xy|² + ω_z² of the root (cost; Deep Squat and Bimanual Pick, paper appendix)."""
     return torch.sum(v.root_lin_vel_w[:, :2] ** 2, -1) + v.root_ang_vel_b[:, 2] ** 2
+
+
+def hand_state(v: StepView) -> torch.Tensor:
+    """1 − mean_h |c_h − ĉ_h|: the hands' closure follows the reference's hand commands.
+
+    The reference closes the grasping hand at contact (the prior's hand schedule); without this
+    term a policy must find by chance that a closed hand near the object holds it. 0 when the
+    view carries no hand state.
+    """
+    if v.hand_state is None or v.ref_hand_state is None:
+        return torch.zeros(v.frame.shape[0], dtype=v.root_pos.dtype)
+    return 1.0 - torch.mean(torch.abs(v.hand_state - v.ref_hand_state), -1)

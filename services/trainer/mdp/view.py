@@ -44,6 +44,8 @@ class StepView:
         phase: (N,) the episode clock's phase t/T in [0, 1] (``protos.observations.episode_phase``).
         terminated: (N,) bool, this step ends the episode early (False while terminations are
             being evaluated; the rewards see the outcome).
+        hand_state: (N, 2) closure of the left and right hands in [0, 1] (None: not tracked).
+        ref_hand_state: (N, 2) the reference's hand commands at this frame (None: not tracked).
     """
 
     frame: torch.Tensor
@@ -75,3 +77,5 @@ class StepView:
     goal_frame: torch.Tensor
     phase: torch.Tensor
     terminated: torch.Tensor
+    hand_state: torch.Tensor | None = None
+    ref_hand_state: torch.Tensor | None = None

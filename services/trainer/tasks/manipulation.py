@@ -45,6 +45,16 @@ def _with_planar_velocity() -> tuple[RewardTerm, ...]:
     return (*default_rewards(), RewardTerm("root_planar_velocity", rw.root_planar_velocity, -0.5))
 
 
+def _with_hand_tracking() -> tuple[RewardTerm, ...]:
+    """The shared rewards plus hand-closure tracking (tasks that grasp: Pick, Pour)."""
+    return (*default_rewards(), RewardTerm("hand_state", rw.hand_state, 0.5))
+
+
+def _with_planar_velocity_and_hands() -> tuple[RewardTerm, ...]:
+    """Bimanual Pick: the planar root-velocity cost and hand-closure tracking."""
+    return (*_with_planar_velocity(), RewardTerm("hand_state", rw.hand_state, 0.5))
+
+
 def _pose(obj: SceneObject) -> np.ndarray:
     return np.r_[np.asarray(obj.pos, dtype=np.float64), np.asarray(obj.quat, dtype=np.float64)]
 
@@ -146,6 +156,11 @@ class PickTask(ObjectTask):
     table_size_m: tuple[float, float, float] = (0.5, 0.8, 0.90)
     """Depth, width, height: the prior's table top under a cube centred at the wrist's z = 0.94 m."""
     object_name: str = "cube"
+    reach_sigma_m: float = 0.3
+    """σ of the dense wrist-to-object kernel (shaping only), m."""
+    lift_shaping_m: float = 0.1
+    """Lift at which the dense lift term saturates (shaping only), m."""
+    rewards: tuple[RewardTerm, ...] = field(default_factory=_with_hand_tracking)
 
     def nominal(self) -> tuple[SceneObject, ...]:
         """Cube on the table in front of the robot."""
@@ -163,8 +178,22 @@ class PickTask(ObjectTask):
         return (obj, table)
 
     def task_reward(self, v: StepView) -> torch.Tensor:
-        """1 while the object is lifted above ``height_m`` after t_g."""
-        return self.success(v).to(v.root_pos.dtype)
+        """r1 (1 while lifted above ``height_m`` after t_g) plus two dense terms shaping towards it.
+
+        The appendix's r1 is an indicator a policy meets only after it has reached, grasped and
+        lifted; alone it gives PPO nothing to follow. Added: a reach kernel ``exp(−d²/σ²)`` of the
+        closest wrist to the object up to the end of the window around t_g, and the lift
+        progress ``clip((z − z_rest) / lift_shaping_m, 0, 1)`` after t_g. Success is r1 alone.
+        """
+        dt = v.root_pos.dtype
+        d = torch.minimum(
+            torch.linalg.norm(v.key_pos[:, _RIGHT_WRIST] - v.object_pos, dim=-1),
+            torch.linalg.norm(v.key_pos[:, _LEFT_WRIST] - v.object_pos, dim=-1),
+        )
+        approach = (v.frame <= v.goal_frame + round(self.window_s * self.hz)).to(dt)
+        reach = torch.exp(-(d**2) / self.reach_sigma_m**2) * approach
+        lift = ((v.object_pos[:, 2] - v.object_rest_pos[:, 2]) / self.lift_shaping_m).clamp(0.0, 1.0)
+        return self.success(v).to(dt) + reach + lift * self.after_goal(v).to(dt)
 
     def success(self, v: StepView) -> torch.Tensor:
         """The object is above ``height_m`` and ``min_lift_m`` above its rest height, after t_g."""
@@ -191,7 +220,7 @@ class BimanualPickTask(PickTask):
     height_m: float = 0.65
     object_size_m: tuple[float, float, float] = (0.25, 0.30, 0.30)
     object_name: str = "box"
-    rewards: tuple[RewardTerm, ...] = field(default_factory=_with_planar_velocity)
+    rewards: tuple[RewardTerm, ...] = field(default_factory=_with_planar_velocity_and_hands)
 
     def nominal(self) -> tuple[SceneObject, ...]:
         """The box on the floor ahead."""
@@ -287,6 +316,9 @@ class DeepSquatTask(ObjectTask):
 
     name: str = "deep_squat"
     height_tolerance_m: float = 0.05
+    height_sigma_m: float = 0.15
+    """σ of the dense pelvis-height kernel (shaping only), m: the default stance's pelvis is
+    ~0.35 m above a deep-squat target, where the kernel is 0.004; at 0.1 m it is 0.64."""
     rewards: tuple[RewardTerm, ...] = field(default_factory=_with_planar_velocity)
 
     def episode(
@@ -306,8 +338,13 @@ class DeepSquatTask(ObjectTask):
         return EpisodeTask({}, key_pos[frame, 0].copy(), frame)
 
     def task_reward(self, v: StepView) -> torch.Tensor:
-        """1 while the pelvis height is within tolerance of the target in the window."""
-        return self.success(v).to(v.root_pos.dtype)
+        """In the window: r1 (pelvis height within tolerance) plus a dense height kernel.
+
+        The kernel ``exp(−Δz²/σ²)`` shapes towards the target height; success is r1 alone.
+        """
+        dz = v.root_pos[:, 2] - v.target_pos[:, 2]
+        kernel = torch.exp(-(dz**2) / self.height_sigma_m**2) * self.in_window(v).to(dz.dtype)
+        return self.success(v).to(dz.dtype) + kernel
 
     def success(self, v: StepView) -> torch.Tensor:
         """Pelvis height within ``height_tolerance_m`` of the target in the window."""
