@@ -49,9 +49,11 @@ def _end_effectors(task_name: str) -> tuple[str, ...]:
     return tuple(KEY_BODIES[i] for i in term.params["bodies"])
 
 
-def test_punch_terminates_on_the_ankles_only() -> None:
-    assert _end_effectors("punch") == ("left_ankle_roll_link", "right_ankle_roll_link")
-    assert "right_wrist_yaw_link" in _end_effectors("pick")
+def test_skill_tasks_terminate_on_the_ankles_only() -> None:
+    ankles = ("left_ankle_roll_link", "right_ankle_roll_link")
+    for name in ("punch", "step_punch", "pick", "deep_squat", "drawer_open", "bimanual_pick"):
+        assert _end_effectors(name) == ankles, name
+    assert "right_wrist_yaw_link" in _end_effectors("none")  # tracking only: BeyondMimic's four
     with pytest.raises(InvalidInput, match="nose"):
         default_terminations(("nose",))
 

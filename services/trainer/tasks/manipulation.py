@@ -21,10 +21,16 @@ import torch
 
 from protos.tasks import SceneObject, SlideJoint, TaskInstance
 from services.trainer.mdp import rewards as rw
-from services.trainer.mdp.terms import RewardTerm
+from services.trainer.mdp.terms import RewardTerm, TerminationTerm
 from services.trainer.mdp.view import StepView
 from services.trainer.scene import KEY_BODIES
-from services.trainer.tasks.base import EpisodeTask, TaskConfig, default_rewards, goal_frame_of
+from services.trainer.tasks.base import (
+    EpisodeTask,
+    TaskConfig,
+    default_rewards,
+    default_terminations,
+    goal_frame_of,
+)
 
 __all__ = [
     "BimanualPickTask",
@@ -68,6 +74,13 @@ class ObjectTask(TaskConfig):
     """Without a task instance: t_g at this fraction of the clip."""
     target_object: str | None = None
     """Object whose position is the interaction point (default: the first)."""
+    terminations: tuple[TerminationTerm, ...] = field(
+        default_factory=lambda: default_terminations(("left_ankle_roll_link", "right_ankle_roll_link"))
+    )
+    """Ankles only for the end-effector test (as Punch): the hands are shaped by the task reward,
+    and the policy starts from the default arms. With the wrists in the test, the first Deep
+    Squat run ended 80–99 % of its episodes on a wrist height (24 min, every episode < 1 s;
+    with zero actions 73 of 73 terminations in 60 steps of 32 envs were a wrist)."""
 
     def nominal(self) -> tuple[SceneObject, ...]:
         """Objects at nominal poses (the first is the task object)."""
