@@ -38,6 +38,8 @@ __all__ = [
     "ROBOT_HEIGHT_M",
     "R_FEATURE_WORLD",
     "SMPL_PARENTS",
+    "TARGET_SOFT_LIMIT_FACTOR",
+    "TARGET_SPEED_FACTOR",
     "VELOCITY_LIMITS",
     "ExtraFrame",
     "G1Embodiment",
@@ -124,6 +126,14 @@ def _joint_kind(name: str) -> str:
 
 VELOCITY_LIMITS: tuple[float, ...] = tuple(_VEL_BY_KIND[_joint_kind(n)] for n in JOINT_NAMES)
 """Joint velocity limits in rad/s, from ``g1_29dof_rev_1_0.urdf`` (``<limit velocity=...>``)."""
+
+TARGET_SOFT_LIMIT_FACTOR = 0.9
+"""Joint position targets stay within this centred fraction of each joint's range (legged_gym's
+soft limit). The gateway clamps every command there, and the trainer's env clips its targets the
+same way, so a policy never learns to lean on a target the robot will not be sent."""
+TARGET_SPEED_FACTOR = 0.5
+"""A joint target moves at most this fraction of the joint's velocity limit (per policy period):
+the gateway's step clamp, applied by the trainer's env too."""
 
 ARMATURE_OMEGA = 2.0 * math.pi * 10.0
 """Natural frequency ω of the PD loop, rad/s (mjlab's G1 constants: 10 Hz)."""

@@ -8,6 +8,7 @@ from typing import Annotated
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
 
+from protos.embodiment import TARGET_SOFT_LIMIT_FACTOR, TARGET_SPEED_FACTOR
 from protos.policy import CONTROL_HZ
 from protos.robot import check_robot_id
 from services.common.settings import CommonSettings
@@ -65,10 +66,12 @@ class GatewaySettings(CommonSettings):
     """kd of the damping command (kp = 0), N·m·s/rad: unitree_rl_gym's ``create_damping_cmd``."""
     tilt_limit_deg: float = Field(default=70.0, gt=0, lt=180)
     """Pelvis tilt from upright that counts as a fall ⇒ damping (mjlab ``bad_orientation``: 70°)."""
-    soft_limit_factor: float = Field(default=0.9, gt=0, le=1)
-    """Targets are clamped to this centred fraction of each joint's range (legged_gym: 0.9)."""
-    max_target_speed_factor: float = Field(default=0.5, gt=0, le=1)
-    """Per-step target change ≤ this × the URDF velocity limit × the period."""
+    soft_limit_factor: float = Field(default=TARGET_SOFT_LIMIT_FACTOR, gt=0, le=1)
+    """Targets are clamped to this centred fraction of each joint's range (legged_gym: 0.9; the
+    trainer's env clips to the same default, ``protos.embodiment.TARGET_SOFT_LIMIT_FACTOR``)."""
+    max_target_speed_factor: float = Field(default=TARGET_SPEED_FACTOR, gt=0, le=1)
+    """Per-step target change ≤ this × the URDF velocity limit × the period (the trainer's env
+    applies the same step clamp)."""
     status_hz: float = Field(default=2.0, gt=0, le=50)
     """Rate of the JSON status on ``dreamctl/robot/{id}/status``, Hz."""
     phase_lock: bool = True

@@ -146,7 +146,12 @@ def bench_trainer(
 
 def _parity(bank: ReferenceBank, backend: BackendName, device: str, steps: int) -> dict[str, object]:
     """Step a MuJoCo env and a ``backend`` env (2 worlds, same seed) with the same actions."""
-    cfg = EnvConfig(randomize=True, adaptive_sampling=False)
+    # Unclamped full-range targets, as when the tolerances were set: with the gateway's clamps the
+    # test clips' first fall reaches a termination threshold 6 mm apart (float32 vs float64) and
+    # the worlds reset on different steps. The clamps are shared NumPy code, not the backend's.
+    cfg = EnvConfig(
+        randomize=True, adaptive_sampling=False, target_limit_factor=1.0, target_speed_factor=None
+    )
     ref = G1TrackingEnv(make_task("punch"), bank, 2, cfg, seed=1)
     other = G1TrackingEnv(make_task("punch"), bank, 2, replace(cfg, backend=backend, device=device), seed=1)
     g = torch.Generator().manual_seed(0)

@@ -37,7 +37,13 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from protos.embodiment import DOF27_JOINT_INDICES, NUM_JOINTS, g1
+from protos.embodiment import (
+    DOF27_JOINT_INDICES,
+    NUM_JOINTS,
+    TARGET_SOFT_LIMIT_FACTOR,
+    TARGET_SPEED_FACTOR,
+    g1,
+)
 from protos.errors import InvalidInput
 from protos.observations import ObsSources, build_observation
 from protos.policy import CONTROL_HZ, DEFAULT_OBSERVATION, OBSERVATION_TERMS, ActionOffset, ObsTerm
@@ -99,9 +105,17 @@ class EnvConfig:
     """The paper's autonomous policy, or the reference-conditioned ``tracking`` variant."""
     action_clip: float = 100.0
     """Raw actions are clipped to ±this (rsl-rl's Gaussian is unbounded; a numerical guard only:
-    the joint targets are clipped to the joint range, as the gateway does). With the per-joint
+    the joint targets are clamped as the gateway clamps them, below). With the per-joint
     scales a wrist moves 0.075 rad per unit, so a reference wrist 1.6 rad from the default pose
     needs |a| ≈ 22."""
+    target_limit_factor: float = TARGET_SOFT_LIMIT_FACTOR
+    """Joint targets are clipped to this centred fraction of each joint's range — the gateway's
+    soft limit, so that training sees the commands the robot gets. (At 1.0, the full range, a
+    Punch policy held the right ankle-roll target beyond the 0.9 soft limit on 99 % of its steps;
+    the gateway then clamped a joint on every tick.)"""
+    target_speed_factor: float | None = TARGET_SPEED_FACTOR
+    """A target moves at most this × the joint's velocity limit × the policy period per step
+    (the gateway's step clamp, applied before the limit clip as there); None: unclamped."""
     hand_time_constant_s: float = 0.1
     """Lag of the hand closure behind its command (the sim robot's)."""
     attach_distance_m: float = 0.08
@@ -146,6 +160,10 @@ class EnvConfig:
             raise InvalidInput("goal_lead_s", f"must be 0 < lo <= hi, got ({lo}, {hi})")
         if self.push_ramp_steps < 0:
             raise InvalidInput("push_ramp_steps", f"must be >= 0, got {self.push_ramp_steps}")
+        if not 0.0 < self.target_limit_factor <= 1.0:
+            raise InvalidInput("target_limit_factor", f"must be in (0, 1], got {self.target_limit_factor}")
+        if self.target_speed_factor is not None and not self.target_speed_factor > 0.0:
+            raise InvalidInput("target_speed_factor", f"must be > 0 or None, got {self.target_speed_factor}")
         from services.trainer.physics import check_backend
 
         check_backend(self.backend, self.device)
@@ -214,6 +232,10 @@ class G1TrackingEnv(VecEnv):
         mid, half = (robot.pos_upper + robot.pos_lower) / 2, (robot.pos_upper - robot.pos_lower) / 2
         f = self.env_cfg.soft_limit_factor
         self._limits = (torch.tensor(mid - f * half), torch.tensor(mid + f * half))
+        g = self.env_cfg.target_limit_factor
+        self._target_bounds = (mid - g * half, mid + g * half)
+        speed = self.env_cfg.target_speed_factor
+        self._max_target_step = None if speed is None else speed * robot.vel_limit / self.env_cfg.control_hz
         self._effort = torch.tensor(robot.effort_limit)
         self.obs_terms = policy_observation_terms(task, self.env_cfg.mode)
         self._noise_slices: list[tuple[slice, float]] = []
@@ -260,6 +282,7 @@ class G1TrackingEnv(VecEnv):
         self.action = np.zeros((n, self.num_actions))
         self.prev_action = np.zeros((n, self.num_actions))
         self.hand_state = np.zeros((n, 2))
+        self._last_target = np.tile(self.default_pos, (n, 1))
         self.attached = np.full((n, 2), -1, dtype=np.int64)
         self.target_pos = np.zeros((n, 3))
         self.goal_frame = np.zeros(n, dtype=np.int64)
@@ -310,7 +333,10 @@ class G1TrackingEnv(VecEnv):
         if cfg.mode == "tracking":
             target[:, self.action_idx] = self.bank.joint_pos[self._ref_index(1)][:, self.action_idx]
         target[:, self.action_idx] += self._action_scales * a[:, : len(self.action_idx)]
-        np.clip(target, self.robot.pos_lower, self.robot.pos_upper, out=target)
+        if self._max_target_step is not None:  # the gateway's order: step clamp, then the limits
+            prev = self._last_target
+            np.clip(target, prev - self._max_target_step, prev + self._max_target_step, out=target)
+        np.clip(target, *self._target_bounds, out=target)
         alpha = min(1.0, 1.0 / (self.hz * cfg.hand_time_constant_s))
         self.hand_state += alpha * ((a[:, len(self.action_idx) :] > 0.0) - self.hand_state)
         self._update_attachments()
@@ -374,7 +400,7 @@ class G1TrackingEnv(VecEnv):
         s, sc = self.state, self.scene
         qpos, qvel = s[:, self._qpos0 : self._qpos0 + self.nq], s[:, self._qvel0 : self._qvel0 + self.nv]
         q, dq = qpos[:, sc.qpos_adr], qvel[:, sc.qvel_adr]
-        target = getattr(self, "_last_target", np.tile(self.default_pos, (self.num_envs, 1)))
+        target = self._last_target
         tau = np.clip(
             self.robot.kp * (target - q) - self.robot.kd * dq,
             -self.robot.effort_limit,
@@ -543,6 +569,7 @@ class G1TrackingEnv(VecEnv):
         # the waist roll/pitch are locked (equalities at 0, as on the robot): start there too
         jp = self.robot.lock_waist(np.clip(jp, self.robot.pos_lower, self.robot.pos_upper))
         qpos[:, self.scene.qpos_adr] = jp
+        self._last_target[ids] = np.clip(jp, *self._target_bounds)  # the step clamp's start
         if noise:
             qpos[:, :2] += self.rng.uniform(-1, 1, (k, 2)) * dr.init_root_pos_m
         qvel[:, :3] = b.root_lin_vel_w[idx]

@@ -164,7 +164,13 @@ def test_a_prior_instance_places_and_sizes_the_scene(bank: ReferenceBank) -> Non
 
 
 def test_residual_actions_offset_the_reference_and_targets_stay_in_range(bank: ReferenceBank) -> None:
-    cfg = EnvConfig(randomize=False, adaptive_sampling=False, mode="tracking")
+    cfg = EnvConfig(
+        randomize=False,
+        adaptive_sampling=False,
+        mode="tracking",
+        target_limit_factor=1.0,
+        target_speed_factor=None,
+    )
     env = G1TrackingEnv(make_task("none"), bank, 2, cfg)
     try:
         nxt = bank.joint_pos[env._ref_index(1)]
@@ -176,7 +182,8 @@ def test_residual_actions_offset_the_reference_and_targets_stay_in_range(bank: R
         assert (env._last_target >= g1().pos_lower - 1e-12).all()
     finally:
         env.close()
-    env = G1TrackingEnv(make_task("none"), bank, 1, EnvConfig(randomize=False))  # autonomous
+    autonomous = EnvConfig(randomize=False, target_speed_factor=None)
+    env = G1TrackingEnv(make_task("none"), bank, 1, autonomous)
     try:
         env.step(torch.zeros(1, 29))
         np.testing.assert_allclose(env._last_target[0], env.default_pos)
@@ -408,3 +415,39 @@ def test_deep_squat_height_kernel_is_dense_in_the_window(bank: ReferenceBank) ->
         assert (task.task_reward(outside) == 0).all()
     finally:
         env.close()
+
+
+def test_targets_are_clamped_as_the_gateway_clamps_them(bank: ReferenceBank) -> None:
+    """The env's joint targets obey the gateway's soft limit (0.9 of each range) and its step clamp
+    (0.5 × velocity limit × period), so a trained policy is sent what it learnt with."""
+    from services.robot_gateway import safety
+    from services.robot_gateway.config import GatewaySettings
+
+    settings = GatewaySettings()
+    robot = g1()
+    lo, hi = safety.soft_limits(robot.pos_lower, robot.pos_upper, settings.soft_limit_factor)
+    max_step = settings.max_target_speed_factor * robot.vel_limit / 50.0
+    env = G1TrackingEnv(make_task("punch"), bank, 2, EnvConfig(randomize=False, adaptive_sampling=False))
+    try:
+        start = env._last_target.copy()
+        env.step(torch.full((2, 29), 90.0))  # far beyond every joint's range
+        first = env._last_target.copy()
+        driven = env.action_idx
+        np.testing.assert_allclose(first[:, driven], np.minimum(start + max_step, hi)[:, driven], atol=1e-12)
+        reached_hi = reached_lo = False
+        for k in range(30):
+            before = env._last_target.copy()
+            _, _, done, _ = env.step(torch.full((2, 29), 90.0 if (k // 10) % 2 == 0 else -90.0))
+            after = env._last_target
+            assert (after <= hi + 1e-12).all() and (after >= lo - 1e-12).all()
+            kept = ~done.numpy()
+            assert (np.abs(after - before)[kept] <= max_step + 1e-12).all()
+            reached_hi |= bool(np.isclose(after[kept][:, driven], hi[driven]).any())
+            reached_lo |= bool(np.isclose(after[kept][:, driven], lo[driven]).any())
+        assert reached_hi and reached_lo  # the soft limits, not the joint range, bound the targets
+    finally:
+        env.close()
+    with pytest.raises(InvalidInput, match="target_limit_factor"):
+        EnvConfig(target_limit_factor=1.5)
+    with pytest.raises(InvalidInput, match="target_speed_factor"):
+        EnvConfig(target_speed_factor=0.0)
