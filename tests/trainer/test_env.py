@@ -3,6 +3,8 @@ gateway's, rewards per policy step, episodes through the clip's end, hand welds.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 
 import numpy as np
@@ -351,6 +353,16 @@ def test_the_punch_reach_kernel_is_felt_from_the_rest_pose(bank: ReferenceBank) 
         env.close()
 
 
+@contextmanager
+def _still_env(task_name: str, bank: ReferenceBank) -> Iterator[G1TrackingEnv]:
+    """Two un-randomised envs of a task, closed afterwards."""
+    env = G1TrackingEnv(make_task(task_name), bank, 2, EnvConfig(randomize=False))
+    try:
+        yield env
+    finally:
+        env.close()
+
+
 def test_hand_tracking_rewards_closure_that_follows_the_reference(bank: ReferenceBank) -> None:
     """Pick tracks the reference's hand commands: the reward is 1 when the hands' closure is the
     reference's and 0 when both are the opposite (without it a grasp is found only by chance)."""
@@ -358,8 +370,7 @@ def test_hand_tracking_rewards_closure_that_follows_the_reference(bank: Referenc
 
     task = make_task("pick")
     assert "hand_state" in {t.name for t in task.reward_terms()}
-    env = G1TrackingEnv(task, bank, 2, EnvConfig(randomize=False))
-    try:
+    with _still_env("pick", bank) as env:
         v = env.view()
         f64 = torch.float64
         ref = torch.tensor([[0.0, 1.0], [1.0, 0.0]], dtype=f64)
@@ -368,14 +379,14 @@ def test_hand_tracking_rewards_closure_that_follows_the_reference(bank: Referenc
         assert torch.allclose(same, torch.ones(2, dtype=f64))
         assert torch.allclose(opposite, torch.zeros(2, dtype=f64))
         assert rw.hand_state(replace(v, hand_state=None)).eq(0).all()
-    finally:
-        env.close()
 
 
 def test_pick_shaping_follows_reach_and_lift_but_success_stays_the_appendixs(bank: ReferenceBank) -> None:
+    from services.trainer.tasks.manipulation import PickTask
+
     task = make_task("pick")
-    env = G1TrackingEnv(task, bank, 2, EnvConfig(randomize=False))
-    try:
+    assert isinstance(task, PickTask)
+    with _still_env("pick", bank) as env:
         v = env.view()
         wrist = v.key_pos[:, KEY_BODIES.index("right_wrist_yaw_link")]
         rest = v.object_rest_pos
@@ -393,14 +404,14 @@ def test_pick_shaping_follows_reach_and_lift_but_success_stays_the_appendixs(ban
         expect = torch.full((2,), 1.0 + float(lifted), dtype=torch.float64)
         assert torch.allclose(task.task_reward(high), expect)
         assert (task.success(high) == lifted).all() and not task.success(low).any()
-    finally:
-        env.close()
 
 
 def test_deep_squat_height_kernel_is_dense_in_the_window(bank: ReferenceBank) -> None:
+    from services.trainer.tasks.manipulation import DeepSquatTask
+
     task = make_task("deep_squat")
-    env = G1TrackingEnv(task, bank, 2, EnvConfig(randomize=False))
-    try:
+    assert isinstance(task, DeepSquatTask)
+    with _still_env("deep_squat", bank) as env:
         v = replace(env.view(), frame=env.view().goal_frame)
         target = v.target_pos.clone()
         at = replace(v, root_pos=target.clone())
@@ -413,8 +424,6 @@ def test_deep_squat_height_kernel_is_dense_in_the_window(bank: ReferenceBank) ->
         assert not task.success(above).any()
         outside = replace(above, frame=v.goal_frame + 100)
         assert (task.task_reward(outside) == 0).all()
-    finally:
-        env.close()
 
 
 def test_targets_are_clamped_as_the_gateway_clamps_them(bank: ReferenceBank) -> None:

@@ -22,7 +22,7 @@ from services.trainer.mdp import rewards as rw
 from services.trainer.mdp import terminations as tm
 from services.trainer.mdp.terms import CriticTerm, RewardTerm, TerminationTerm
 from services.trainer.mdp.view import StepView
-from services.trainer.scene import KEY_BODIES
+from services.trainer.scene import FEET, KEY_BODIES
 
 __all__ = [
     "FEET_AND_WRISTS",
@@ -32,6 +32,7 @@ __all__ = [
     "default_critic",
     "default_rewards",
     "default_terminations",
+    "feet_only_terminations",
     "goal_frame_of",
 ]
 
@@ -95,6 +96,16 @@ def default_terminations(
         ),
         TerminationTerm("bad_floor_contact", tm.bad_floor_contact, {"clearance": 0.05}),
     )
+
+
+def feet_only_terminations() -> tuple[TerminationTerm, ...]:
+    """:func:`default_terminations` with the end-effector height test on the feet (ankles) only.
+
+    Every skill task uses it: the hands are shaped by the task reward from the default arms, and a
+    wrist test ends episodes before the arms are learnt (Punch: 60 of 64 episodes in the second
+    before t_g; the first Deep Squat run: 80–99 % of its episodes, every one < 1 s).
+    """
+    return default_terminations(FEET)
 
 
 def default_critic() -> tuple[CriticTerm, ...]:

@@ -28,7 +28,7 @@ from services.trainer.tasks.base import (
     EpisodeTask,
     TaskConfig,
     default_rewards,
-    default_terminations,
+    feet_only_terminations,
     goal_frame_of,
 )
 
@@ -61,6 +61,14 @@ def _with_planar_velocity_and_hands() -> tuple[RewardTerm, ...]:
     return (*_with_planar_velocity(), RewardTerm("hand_state", rw.hand_state, 0.5))
 
 
+def _closest_wrist(v: StepView, point: torch.Tensor) -> torch.Tensor:
+    """(N,) distance from ``point`` (N, 3) to the nearer of the two wrists, m."""
+    return torch.minimum(
+        torch.linalg.norm(v.key_pos[:, _RIGHT_WRIST] - point, dim=-1),
+        torch.linalg.norm(v.key_pos[:, _LEFT_WRIST] - point, dim=-1),
+    )
+
+
 def _pose(obj: SceneObject) -> np.ndarray:
     return np.r_[np.asarray(obj.pos, dtype=np.float64), np.asarray(obj.quat, dtype=np.float64)]
 
@@ -74,13 +82,10 @@ class ObjectTask(TaskConfig):
     """Without a task instance: t_g at this fraction of the clip."""
     target_object: str | None = None
     """Object whose position is the interaction point (default: the first)."""
-    terminations: tuple[TerminationTerm, ...] = field(
-        default_factory=lambda: default_terminations(("left_ankle_roll_link", "right_ankle_roll_link"))
-    )
-    """Ankles only for the end-effector test (as Punch): the hands are shaped by the task reward,
-    and the policy starts from the default arms. With the wrists in the test, the first Deep
-    Squat run ended 80–99 % of its episodes on a wrist height (24 min, every episode < 1 s;
-    with zero actions 73 of 73 terminations in 60 steps of 32 envs were a wrist)."""
+    terminations: tuple[TerminationTerm, ...] = field(default_factory=feet_only_terminations)
+    """Ankles only for the end-effector test, as Punch (``feet_only_terminations``): with the
+    wrists in it the first Deep Squat run ended 80–99 % of its episodes on a wrist height (with
+    zero actions, every termination in 60 steps of 32 envs was a wrist)."""
 
     def nominal(self) -> tuple[SceneObject, ...]:
         """Objects at nominal poses (the first is the task object)."""
@@ -143,10 +148,7 @@ class ObjectTask(TaskConfig):
 
     def hand_error(self, v: StepView) -> torch.Tensor:
         """Closest wrist to the interaction point, m, inside the window (+inf outside)."""
-        d = torch.minimum(
-            torch.linalg.norm(v.key_pos[:, _RIGHT_WRIST] - v.target_pos, dim=-1),
-            torch.linalg.norm(v.key_pos[:, _LEFT_WRIST] - v.target_pos, dim=-1),
-        )
+        d = _closest_wrist(v, v.target_pos)
         return torch.where(self.in_window(v), d, torch.full_like(d, float("inf")))
 
     def control_error(self, v: StepView) -> torch.Tensor:
@@ -199,10 +201,7 @@ class PickTask(ObjectTask):
         progress ``clip((z − z_rest) / lift_shaping_m, 0, 1)`` after t_g. Success is r1 alone.
         """
         dt = v.root_pos.dtype
-        d = torch.minimum(
-            torch.linalg.norm(v.key_pos[:, _RIGHT_WRIST] - v.object_pos, dim=-1),
-            torch.linalg.norm(v.key_pos[:, _LEFT_WRIST] - v.object_pos, dim=-1),
-        )
+        d = _closest_wrist(v, v.object_pos)
         approach = (v.frame <= v.goal_frame + round(self.window_s * self.hz)).to(dt)
         reach = torch.exp(-(d**2) / self.reach_sigma_m**2) * approach
         lift = ((v.object_pos[:, 2] - v.object_rest_pos[:, 2]) / self.lift_shaping_m).clamp(0.0, 1.0)

@@ -24,7 +24,7 @@ from services.trainer.tasks.base import (
     DomainRandomization,
     EpisodeTask,
     TaskConfig,
-    default_terminations,
+    feet_only_terminations,
     goal_frame_of,
 )
 
@@ -58,9 +58,7 @@ class PunchTask(TaskConfig):
     """Targets ±7 cm around each clip's own: the policy generalises between the batch's clips
     instead of memorising them, and a 16-clip demo batch (targets x 0.45–0.54, y −0.13–0.06,
     z 0.95–1.08 m) then covers the appendix's whole range (x 0.45–0.55, y −0.2–0.1, z 0.95–1.1)."""
-    terminations: tuple[TerminationTerm, ...] = field(
-        default_factory=lambda: default_terminations(("left_ankle_roll_link", "right_ankle_roll_link"))
-    )
+    terminations: tuple[TerminationTerm, ...] = field(default_factory=feet_only_terminations)
     """Ankles only for the end-effector test: a sampled punch swings the arms faster than the
     G1's PD-driven arms follow, and a wrist-height termination ended 60 of 64 episodes of a partly
     trained policy in the second before t_g (where the task is scored)."""
