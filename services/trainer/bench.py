@@ -39,7 +39,7 @@ from services.trainer.physics import BackendName
 from services.trainer.references import ReferenceBank, load_trajectories
 from services.trainer.tasks import make_task
 
-__all__ = ["PARITY_STEPS", "bench_backend", "bench_trainer"]
+__all__ = ["PARITY_STEPS", "bench_backend", "bench_trainer", "parity_config"]
 
 logger = logging.getLogger(__name__)
 
@@ -144,14 +144,23 @@ def bench_trainer(
     return last
 
 
-def _parity(bank: ReferenceBank, backend: BackendName, device: str, steps: int) -> dict[str, object]:
-    """Step a MuJoCo env and a ``backend`` env (2 worlds, same seed) with the same actions."""
-    # Unclamped full-range targets, as when the tolerances were set: with the gateway's clamps the
-    # test clips' first fall reaches a termination threshold 6 mm apart (float32 vs float64) and
-    # the worlds reset on different steps. The clamps are shared NumPy code, not the backend's.
-    cfg = EnvConfig(
+def parity_config() -> EnvConfig:
+    """The env settings every backend parity comparison uses (this bench and the parity tests).
+
+    Randomised worlds, uniform starts, and unclamped full-range targets — the scenario the
+    tolerances were set on: with the gateway's clamps the test clips' first fall reaches a
+    termination threshold with the pelvis 6 mm apart (float32 vs float64; world 0, step 44), and
+    the comparison needs both backends to terminate the same worlds. The clamps run in shared
+    NumPy code ahead of the backend, so the physics' parity does not depend on them.
+    """
+    return EnvConfig(
         randomize=True, adaptive_sampling=False, target_limit_factor=1.0, target_speed_factor=None
     )
+
+
+def _parity(bank: ReferenceBank, backend: BackendName, device: str, steps: int) -> dict[str, object]:
+    """Step a MuJoCo env and a ``backend`` env (2 worlds, same seed) with the same actions."""
+    cfg = parity_config()
     ref = G1TrackingEnv(make_task("punch"), bank, 2, cfg, seed=1)
     other = G1TrackingEnv(make_task("punch"), bank, 2, replace(cfg, backend=backend, device=device), seed=1)
     g = torch.Generator().manual_seed(0)

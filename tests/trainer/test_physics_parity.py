@@ -22,6 +22,7 @@ import torch
 
 from protos.errors import InvalidInput
 from services.cli import main
+from services.trainer.bench import parity_config
 from services.trainer.env import EnvConfig, G1TrackingEnv
 from services.trainer.physics import RANDOMIZED_FIELDS, BackendName, check_backend
 from services.trainer.references import ReferenceBank
@@ -65,14 +66,7 @@ CPU's vector units)."""
 
 @pytest.mark.parametrize("backend", ["mjx", "warp"])
 def test_a_gpu_backend_on_cpu_steps_like_mujoco(bank: ReferenceBank, backend: BackendName) -> None:
-    # Full-range targets, unclamped (the scenario the tolerances were set on): with the gateway's
-    # clamps this seed's first fall reaches a termination threshold with the pelvis 6 mm apart
-    # (float32 vs float64; world 0, step 44) and the comparison needs both backends to terminate
-    # the same worlds. The clamps run in shared
-    # NumPy code ahead of the backend, so parity of the physics does not depend on them.
-    cfg = EnvConfig(
-        randomize=True, adaptive_sampling=False, target_limit_factor=1.0, target_speed_factor=None
-    )
+    cfg = parity_config()  # unclamped targets: see its docstring
     ref, other = (
         G1TrackingEnv(make_task("punch"), bank, 2, replace(cfg, backend=b), seed=1)
         for b in ("mujoco", backend)
