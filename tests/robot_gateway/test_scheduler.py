@@ -19,7 +19,9 @@ def test_deadlines_stay_on_the_absolute_grid() -> None:
     # overrun and skip some, but never shifts the grid)
     assert all((d - first) % 5_000_000 == 0 for d in deadlines)
     assert deadlines == sorted(set(deadlines)) and deadlines[0] == first
-    assert len(deadlines) - 1 + sched.stats.skipped == (deadlines[-1] - first) // 5_000_000
+    # each tick advances the grid one period and each skipped deadline one more (the last tick's
+    # work may overrun too, skipping a deadline after the last one recorded)
+    assert len(deadlines) + sched.stats.skipped == (sched.next_deadline_ns - first) // 5_000_000
     assert sched.stats.ticks == 20
     assert all(j >= 0 for j in sched.stats.jitter_ns)
 
