@@ -227,13 +227,14 @@ def test_registry_and_validation() -> None:
 
 def test_template_filters_run_on_a_sample() -> None:
     task = TASKS["deep_squat"]
-    sample = task.sample(0, T + 40)
+    extra = task.min_num_frames - T
+    sample = task.sample(0, T + extra)
     traj = standing()
     traj = RobotTrajectory(
         fps=FPS,
-        root_pos=np.concatenate([traj.root_pos, np.repeat(traj.root_pos[-1:], 40, 0)]),
-        root_quat=np.concatenate([traj.root_quat, np.repeat(traj.root_quat[-1:], 40, 0)]),
-        joint_pos=np.concatenate([traj.joint_pos, np.repeat(traj.joint_pos[-1:], 40, 0)]),
+        root_pos=np.concatenate([traj.root_pos, np.repeat(traj.root_pos[-1:], extra, 0)]),
+        root_quat=np.concatenate([traj.root_quat, np.repeat(traj.root_quat[-1:], extra, 0)]),
+        joint_pos=np.concatenate([traj.joint_pos, np.repeat(traj.joint_pos[-1:], extra, 0)]),
     )
     verdicts = run_filters(task.filters, FilterContext(traj, sample.instance))
     by_name = {v.name: v for v in verdicts}

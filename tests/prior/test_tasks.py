@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from protos.embodiment import FEATURE_KEYPOINT_NAMES
+from protos.embodiment import FEATURE_KEYPOINT_NAMES, FEATURE_KEYPOINTS
 from protos.errors import InvalidInput
 from protos.motion import MAX_FRAMES
 from protos.rotations import rotation_angle_np
@@ -35,6 +35,11 @@ SEEDS = range(25)
 
 def _goal(sample: TaskSample, keypoint: str) -> tuple[int, np.ndarray]:
     (t,) = sample.instance.targets_of(keypoint)
+    if sample.task == "deep_squat":  # held over a span centred on the event frame
+        t_g = sample.instance.events["contact"]
+        assert len(t.xyz) == 1 and t.frames == tuple(range(t.frames[0], t.frames[-1] + 1))
+        assert t.frames[0] + t.frames[-1] == 2 * t_g
+        return t_g, np.asarray(t.xyz[0])
     assert len(t.frames) == 1
     return t.frames[0], np.asarray(t.xyz[0])
 
@@ -185,6 +190,30 @@ def test_single_goal_tasks_ranges(name: str, keypoint: str, ranges: tuple, frame
             target = s.instance.scene.object("target")
             assert target.pos == tuple(p) and not target.collides
             assert s.instance.scene.obstacles() == ()
+
+
+def test_deep_squat_goes_down_smoothly_holds_and_rises_leaning_forward() -> None:
+    task = TASKS["deep_squat"]
+    stand = rest_frame_pose(dict(FEATURE_KEYPOINTS)["pelvis"])[0]
+    for seed in SEEDS:
+        s = task.sample(seed)
+        t_g, p = _goal(s, "pelvis")
+        (goal,) = s.instance.targets_of("pelvis")
+        assert len(goal.frames) == 2 * round(task.hold_s * 20) + 1  # 1 s held at p
+        (path,) = s.instance.targets_of("pelvis", ("path",))
+        assert set(path.frames) | set(goal.frames) == set(range(s.num_frames))  # every frame prompted
+        z = np.zeros(s.num_frames)
+        z[list(goal.frames)] = p[2]
+        z[list(path.frames)] = path.positions()[:, 2]
+        assert z[0] == pytest.approx(stand[2]) and z[-1] == pytest.approx(stand[2])
+        accel = np.abs(np.diff(z, 2)) * 20**2
+        assert accel.max() < 0.1 * 9.81  # a single-frame goal asks for 3-5 g
+        (neck,) = s.instance.targets_of("neck", ("path",))
+        lean = neck.positions()[t_g, 0] - p[0]
+        assert lean > 0.15  # the trunk leans forward over the feet at the bottom
+    flat = dataclasses.replace(task, hold_s=0.0, descent_s=0.0).sample(0)
+    prompted = [(t.keypoint, len(t.frames)) for t in flat.instance.targets if t.role != "stance"]
+    assert prompted == [("pelvis", 1)]
 
 
 def test_bimanual_pick_grips_the_box_sides_and_lifts() -> None:
