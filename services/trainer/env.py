@@ -283,6 +283,8 @@ class G1TrackingEnv(VecEnv):
         self.prev_action = np.zeros((n, self.num_actions))
         self.hand_state = np.zeros((n, 2))
         self._last_target = np.tile(self.default_pos, (n, 1))
+        self.target_excess = np.zeros((n, NUM_JOINTS))
+        """Per env, the last step's joint targets minus those sent after the clamps, rad."""
         self.attached = np.full((n, 2), -1, dtype=np.int64)
         self.target_pos = np.zeros((n, 3))
         self.goal_frame = np.zeros(n, dtype=np.int64)
@@ -333,10 +335,12 @@ class G1TrackingEnv(VecEnv):
         if cfg.mode == "tracking":
             target[:, self.action_idx] = self.bank.joint_pos[self._ref_index(1)][:, self.action_idx]
         target[:, self.action_idx] += self._action_scales * a[:, : len(self.action_idx)]
+        desired = target.copy()
         if self._max_target_step is not None:  # the gateway's order: step clamp, then the limits
             prev = self._last_target
             np.clip(target, prev - self._max_target_step, prev + self._max_target_step, out=target)
         np.clip(target, *self._target_bounds, out=target)
+        self.target_excess = desired - target
         alpha = min(1.0, 1.0 / (self.hz * cfg.hand_time_constant_s))
         self.hand_state += alpha * ((a[:, len(self.action_idx) :] > 0.0) - self.hand_state)
         self._update_attachments()
@@ -445,6 +449,7 @@ class G1TrackingEnv(VecEnv):
             terminated=torch.zeros(self.num_envs, dtype=torch.bool),
             hand_state=t(self.hand_state.copy()),
             ref_hand_state=t(np.asarray(b.hand_state[idx], dtype=np.float64)),
+            target_excess=t(self.target_excess.copy()),
         )
 
     def phase(self) -> np.ndarray:
@@ -570,6 +575,7 @@ class G1TrackingEnv(VecEnv):
         jp = self.robot.lock_waist(np.clip(jp, self.robot.pos_lower, self.robot.pos_upper))
         qpos[:, self.scene.qpos_adr] = jp
         self._last_target[ids] = np.clip(jp, *self._target_bounds)  # the step clamp's start
+        self.target_excess[ids] = 0.0
         if noise:
             qpos[:, :2] += self.rng.uniform(-1, 1, (k, 2)) * dr.init_root_pos_m
         qvel[:, :3] = b.root_lin_vel_w[idx]

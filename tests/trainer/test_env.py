@@ -426,6 +426,38 @@ def test_deep_squat_height_kernel_is_dense_in_the_window(bank: ReferenceBank) ->
         assert (task.task_reward(outside) == 0).all()
 
 
+def test_the_part_of_a_target_the_clamps_cut_is_a_cost(bank: ReferenceBank) -> None:
+    """``target_clamp`` charges what the clamps took away: 0 for targets inside them, the excess
+    (asked − sent, per joint, summed) for targets beyond; every skill task carries it."""
+    from services.trainer.mdp import rewards as rw
+
+    assert all(
+        "target_clamp" in {t.name for t in make_task(n).reward_terms()}
+        for n in ("punch", "deep_squat", "pick")
+    )
+    with _still_env("punch", bank) as env:
+        hold = np.zeros((2, 29))  # ask for the target already sent: inside both clamps
+        hold[:, : len(env.action_idx)] = (env._last_target - env.default_pos)[
+            :, env.action_idx
+        ] / env._action_scales
+        env.step(torch.tensor(hold))
+        assert np.abs(env.target_excess).max() < 1e-9
+        assert float(rw.target_clamp(env.view()).abs().max()) < 1e-9
+        sent_before = env._last_target.copy()
+        env.step(torch.full((2, 29), 5.0))
+        asked = np.tile(env.default_pos, (2, 1))
+        asked[:, env.action_idx] += env._action_scales * np.clip(
+            5.0, -env.env_cfg.action_clip, env.env_cfg.action_clip
+        )
+        np.testing.assert_allclose(env.target_excess, asked - env._last_target, atol=1e-12)
+        assert (env._last_target != sent_before).any() and (env.target_excess[:, env.action_idx] > 0).any()
+        cost = rw.target_clamp(env.view()).numpy()
+        np.testing.assert_allclose(cost, np.abs(asked - env._last_target).sum(1), rtol=1e-9)
+        assert (cost > 0).all()
+        untracked = replace(env.view(), target_excess=None)
+        assert float(rw.target_clamp(untracked).abs().max()) == 0.0
+
+
 def test_targets_are_clamped_as_the_gateway_clamps_them(bank: ReferenceBank) -> None:
     """The env's joint targets obey the gateway's soft limit (0.9 of each range) and its step clamp
     (0.5 × velocity limit × period), so a trained policy is sent what it learnt with."""

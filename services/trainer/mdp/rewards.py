@@ -31,6 +31,7 @@ __all__ = [
     "root_ori",
     "root_planar_velocity",
     "root_pos",
+    "target_clamp",
     "terminated",
     "torques",
     "yaw_of",
@@ -122,6 +123,19 @@ def joint_limits(v: StepView) -> torch.Tensor:
     below = (v.pos_lower - v.q).clamp(min=0.0)
     above = (v.q - v.pos_upper).clamp(min=0.0)
     return torch.sum(below + above, -1)
+
+
+def target_clamp(v: StepView) -> torch.Tensor:
+    """Σ_j |target asked − target sent|, rad: how far the gateway's clamps cut this step's targets (cost).
+
+    Isaac Lab's ``applied_torque_limits`` idea on the targets: a target beyond a clamp changes
+    nothing on the robot, so without a cost the policy drifts there at no loss and then cannot
+    correct quickly (run E's policy held its left ankle-roll target beyond the soft limit on 92 % of
+    its evaluation steps). 0 where the env does not track it.
+    """
+    if v.target_excess is None:
+        return torch.zeros(v.q.shape[0], dtype=v.q.dtype)
+    return torch.sum(torch.abs(v.target_excess), -1)
 
 
 def torques(v: StepView) -> torch.Tensor:

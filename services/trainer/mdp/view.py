@@ -46,6 +46,8 @@ class StepView:
             being evaluated; the rewards see the outcome).
         hand_state: (N, 2) closure of the left and right hands in [0, 1] (None: not tracked).
         ref_hand_state: (N, 2) the reference's hand commands at this frame (None: not tracked).
+        target_excess: (N, 29) the policy's joint targets minus those sent after the gateway's
+            clamps, rad: what the clamps took away this step (None: not tracked).
     """
 
     frame: torch.Tensor
@@ -79,3 +81,4 @@ class StepView:
     terminated: torch.Tensor
     hand_state: torch.Tensor | None = None
     ref_hand_state: torch.Tensor | None = None
+    target_excess: torch.Tensor | None = None

@@ -41,7 +41,8 @@ def default_rewards() -> tuple[RewardTerm, ...]:
     """The shared reward terms (weights per second; the env multiplies their sum by the step dt).
 
     Tracking kernels and regularisers as mjlab's G1 tracking task (``body_pos`` 1, root terms 0.5,
-    ``action_rate`` −0.1, ``joint_limits`` −10); the alive bonus and the termination penalty of the
+    ``action_rate`` −0.1, ``joint_limits`` −10), the part of the targets the gateway's clamps cut
+    (``target_clamp`` −1 per rad; ours, after run E); the alive bonus and the termination penalty of the
     DreamControl code (−200 per termination, i.e. −4 at 50 Hz: worth 1 s of perfect tracking plus
     the alive bonus over several seconds, so falling is never the cheaper way out).
     """
@@ -56,6 +57,7 @@ def default_rewards() -> tuple[RewardTerm, ...]:
         RewardTerm("terminated", rw.terminated, -200.0),
         RewardTerm("action_rate", rw.action_rate, -0.1),
         RewardTerm("joint_limits", rw.joint_limits, -10.0),
+        RewardTerm("target_clamp", rw.target_clamp, -1.0),
         RewardTerm("torques", rw.torques, -0.01),
         RewardTerm("foot_slip", rw.foot_slip, -0.5),
     )
