@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from protos.embodiment import JOINT_NAMES
 from protos.errors import InvalidInput
 from protos.policy import METADATA_FILES, PolicyMetadata
 from services.common.render import render_gif
@@ -44,6 +45,9 @@ class EvalResult:
         strict_success_ratio: Fraction that achieved the strict criterion.
         upright_ratio: Fraction that ran to the end of the clip and the hold without a termination.
         mode: The policy's mode (``autonomous`` or ``tracking``).
+        clamped_share: Per joint (``protos.embodiment.JOINT_NAMES``), the share of the episodes'
+            policy steps on which the gateway's clamps cut its target; joints cut on ≥ 1 % of the
+            steps, most cut first (a policy that leans on a limit-pinned target shows here).
     """
 
     task: str
@@ -56,6 +60,7 @@ class EvalResult:
     strict_success_ratio: float | None = None
     upright_ratio: float | None = None
     mode: str = "autonomous"
+    clamped_share: dict[str, float] | None = None
 
     def to_json(self) -> dict[str, object]:
         """JSON-ready dict."""
@@ -113,13 +118,17 @@ def evaluate_policy(
     try:
         obs = env.get_observations()
         limit = env.max_episode_length + 1
+        clamped, live_steps = np.zeros(env.target_excess.shape[1]), 0
         for step in range(limit):
             if video is not None and env.episodes_done[0] == 0 and step % 2 == 0:
                 frames.append(env.qpos(0))
                 mocap.append(env.mocap(0))
             with torch.no_grad():
                 action = module(obs["policy"])
+            live = env.episodes_done == 0  # still in the first episode: the one scored
             obs, _, _, _ = env.step(action)
+            clamped += (np.abs(env.target_excess[live]) > 1e-9).sum(0)
+            live_steps += int(live.sum())
             if (env.episodes_done > 0).all():
                 break
         out = env.first_outcome.copy()
@@ -144,7 +153,17 @@ def evaluate_policy(
         strict_success_ratio=float(np.nan_to_num(out[:, 3], nan=0.0).mean()),
         upright_ratio=float(1.0 - terminated.mean()),
         mode=mode,
+        clamped_share=_clamped_share(clamped, live_steps),
     )
+
+
+def _clamped_share(counts: np.ndarray, steps: int, floor: float = 0.01) -> dict[str, float]:
+    """Joint name → share of ``steps`` its target was clamped, for shares ≥ ``floor``, largest first."""
+    if steps <= 0:
+        return {}
+    share = counts / steps
+    order = np.argsort(-share, kind="stable")
+    return {JOINT_NAMES[j]: round(float(share[j]), 4) for j in order if share[j] >= floor}
 
 
 def format_table(results: list[EvalResult]) -> str:

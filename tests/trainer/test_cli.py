@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from protos.embodiment import JOINT_NAMES
 from services.cli import main
 
 
@@ -30,6 +32,9 @@ def test_train_then_eval(reference_dir: Path, tmp_path: Path, capsys: pytest.Cap
     assert record["episodes"] == 4 and 0.0 <= record["success_ratio"] <= 1.0
     assert record["start_lead_s"] is None and record["mode"] == "autonomous"
     assert 0.0 <= record["strict_success_ratio"] <= record["success_ratio"] <= 1.0
+    shares = record["clamped_share"]  # joint → share of steps the gateway's clamps cut its target
+    assert set(shares) <= set(JOINT_NAMES) and all(0.01 <= v <= 1.0 for v in shares.values())
+    assert list(shares.values()) == sorted(shares.values(), reverse=True)
     # episodes started 1 s before t_g, with env 0's episode rendered
     video = tmp_path / "rollout.gif"
     args = ["trainer", "eval", "--task", "punch", "--policy", str(run / "policy"), "--references"]
@@ -45,6 +50,17 @@ def test_train_then_eval(reference_dir: Path, tmp_path: Path, capsys: pytest.Cap
     args[args.index("--start-lead-s") + 1] = "-1"
     assert main(args) == 2
     assert "start_lead_s:" in capsys.readouterr().err
+
+
+def test_clamped_share_lists_the_joints_cut_on_at_least_one_percent() -> None:
+    from services.trainer.evaluate import _clamped_share
+
+    counts = np.zeros(len(JOINT_NAMES))
+    counts[JOINT_NAMES.index("left_ankle_roll_joint")] = 92
+    counts[JOINT_NAMES.index("right_knee_joint")] = 3
+    counts[0] = 0.5
+    assert _clamped_share(counts, 100) == {"left_ankle_roll_joint": 0.92, "right_knee_joint": 0.03}
+    assert _clamped_share(counts, 0) == {}
 
 
 @pytest.mark.parametrize(
