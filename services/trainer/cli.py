@@ -95,6 +95,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="fraction of episodes started shortly before t_g (default: EnvConfig's; 1 = only those)",
     )
     tr.add_argument(
+        "--target-clamps",
+        choices=TARGET_CLAMPS,
+        default="gateway",
+        help="which of the gateway's joint-target clamps training applies: gateway = both, the step "
+        "clamp then the soft limits (default; what the robot is sent); limits / step = only one; "
+        "none = full-range, unclamped targets. Anything but gateway is an ablation: the gateway "
+        "clamps every policy's targets on the robot",
+    )
+    tr.add_argument(
         "--push-ramp-steps",
         type=int,
         default=None,
@@ -168,6 +177,22 @@ def _bank(path: Path, root_cutoff_hz: float | None = None):  # type: ignore[no-u
     return ReferenceBank.from_trajectories(load_trajectories(path), CONTROL_HZ, root_cutoff_hz=root_cutoff_hz)
 
 
+TARGET_CLAMPS = ("gateway", "limits", "step", "none")
+"""``--target-clamps`` choices: which of the gateway's two target clamps the training env applies."""
+
+
+def _target_clamps(choice: str) -> dict[str, Any]:
+    """EnvConfig overrides for a ``--target-clamps`` choice (empty for the gateway's both)."""
+    if choice not in TARGET_CLAMPS:
+        raise InvalidInput("target_clamps", f"must be one of {', '.join(TARGET_CLAMPS)}, got {choice!r}")
+    out: dict[str, Any] = {}
+    if choice in ("step", "none"):
+        out["target_limit_factor"] = 1.0
+    if choice in ("limits", "none"):
+        out["target_speed_factor"] = None
+    return out
+
+
 def _goal_sampling(args: argparse.Namespace) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if args.goal_focus is not None:
@@ -208,6 +233,7 @@ def _train(args: argparse.Namespace) -> int:
         backend=args.backend,
         device=args.device,
         **_goal_sampling(args),
+        **_target_clamps(args.target_clamps),
     )
     model = ActorCriticConfig()
     if args.init_noise_std is not None:
@@ -256,6 +282,7 @@ def _train(args: argparse.Namespace) -> int:
         "ranks": world,
         "references": str(args.references),
         "root_cutoff_hz": args.root_cutoff_hz,
+        "target_clamps": args.target_clamps,
     }
     paths = export_policy(
         runner.alg.get_policy(),

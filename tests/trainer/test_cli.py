@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protos.embodiment import JOINT_NAMES
+from protos.embodiment import JOINT_NAMES, TARGET_SOFT_LIMIT_FACTOR, TARGET_SPEED_FACTOR
 from services.cli import main
 
 
@@ -22,6 +22,7 @@ def test_train_then_eval(reference_dir: Path, tmp_path: Path, capsys: pytest.Cap
     assert Path(out["policy"]["onnx"]).is_file() and not (run / "policy" / "reference.npz").exists()
     meta = json.loads(Path(out["policy"]["torchscript"]).read_text())["meta"]
     assert meta["root_cutoff_hz"] == 3.0 and meta["ranks"] == 1  # what eval reads back
+    assert meta["target_clamps"] == "gateway"  # the default: trained on what the robot is sent
     result = tmp_path / "eval.json"
     args = ["trainer", "eval", "--task", "punch", "--policy", str(run / "policy"), "--references"]
     args += [str(reference_dir), "--num-envs", "4", "--threads", "1", "--out", str(result)]
@@ -93,3 +94,36 @@ def test_an_unknown_mode_is_refused(
     with pytest.raises(SystemExit) as info:
         main([*args, "--out", str(tmp_path / "r"), "--mode", "dance"])
     assert info.value.code == 2 and "--mode: invalid choice" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("choice", "limit_factor", "speed_factor"),
+    [
+        ("gateway", TARGET_SOFT_LIMIT_FACTOR, TARGET_SPEED_FACTOR),
+        ("limits", TARGET_SOFT_LIMIT_FACTOR, None),
+        ("step", 1.0, TARGET_SPEED_FACTOR),
+        ("none", 1.0, None),
+    ],
+)
+def test_target_clamps_choose_which_of_the_gateway_clamps_training_applies(
+    choice: str, limit_factor: float, speed_factor: float | None
+) -> None:
+    from services.trainer.cli import _target_clamps
+    from services.trainer.env import EnvConfig
+
+    cfg = EnvConfig(**_target_clamps(choice))
+    assert cfg.target_limit_factor == limit_factor and cfg.target_speed_factor == speed_factor
+
+
+def test_an_unknown_target_clamps_choice_is_refused(
+    reference_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from protos.errors import InvalidInput
+    from services.trainer.cli import _target_clamps
+
+    args = ["trainer", "train", "--task", "punch", "--references", str(reference_dir), "--iterations", "1"]
+    with pytest.raises(SystemExit) as info:
+        main([*args, "--out", str(tmp_path / "r"), "--target-clamps", "soft"])
+    assert info.value.code == 2 and "--target-clamps: invalid choice" in capsys.readouterr().err
+    with pytest.raises(InvalidInput, match="target_clamps"):
+        _target_clamps("soft")
