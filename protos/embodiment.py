@@ -319,6 +319,17 @@ class G1Embodiment:
             out[..., JOINT_NAMES.index(name)] = 0.0
         return out
 
+    def soft_bounds(self, factor: float = TARGET_SOFT_LIMIT_FACTOR) -> tuple[np.ndarray, np.ndarray]:
+        """The centred ``factor`` of each joint's range, ``(lower, upper)`` in rad.
+
+        1.0 gives the MJCF limits; the default is the gateway's soft limit, where it clamps every
+        command.
+        """
+        if not 0.0 < factor <= 1.0:
+            raise ValueError(f"factor must be in (0, 1], got {factor}")
+        mid, half = (self.pos_upper + self.pos_lower) / 2, (self.pos_upper - self.pos_lower) / 2
+        return mid - factor * half, mid + factor * half
+
     def to_dof27(self, q: np.ndarray) -> np.ndarray:
         """Select the 27 free joints of ``q`` (..., 29) -> (..., 27)."""
         return np.asarray(q)[..., list(DOF27_JOINT_INDICES)]

@@ -87,7 +87,7 @@ def test_joint_limits_waist_and_schedule_hold(
     for name, r in results.items():
         out = r.trajectory
         assert out.num_frames == clip.num_frames and out.fps == clip.fps
-        assert joint_limit_violations(out.joint_pos, g.pos_lower, g.pos_upper) == 0
+        assert joint_limit_violations(out.joint_pos, *g.soft_bounds()) == 0  # the gateway's soft limit
         for joint in emb.LOCKED_WAIST_JOINTS:
             np.testing.assert_array_equal(out.joint_pos[:, emb.JOINT_NAMES.index(joint)], 0.0)
         np.testing.assert_array_equal(out.hand_state, samples[name].hand_state)

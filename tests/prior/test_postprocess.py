@@ -85,8 +85,8 @@ def test_f_post_grounds_a_hovering_clip_and_meets_a_constraint_on_the_robot(hove
         assert np.mean(np.abs(low) < 0.02) >= 0.9, np.percentile(low, [5, 50, 95])
         assert low.min() > -0.02
         assert _grounded_foot_speed(t, f) < 0.1  # m/s: a grounded foot stays put
-        g = emb.g1()
-        assert ((t.joint_pos >= g.pos_lower) & (t.joint_pos <= g.pos_upper)).all()
+        lo, hi = emb.g1().soft_bounds()  # the gateway's soft limit, where it clamps commands
+        assert ((t.joint_pos >= lo - 1e-9) & (t.joint_pos <= hi + 1e-9)).all()
     free, held = trajs
     wrist_free, _ = frame_poses(
         ("right_wrist_yaw_link",), free.root_pos, free.root_quat, free.joint_pos, engine="mujoco"

@@ -48,23 +48,27 @@ class AdamSchedule:
     """Adam's denominator floor."""
 
 
-def joint_box(lock_waist: bool, dtype: Any) -> tuple[jax.Array, jax.Array, jax.Array]:
+def joint_box(
+    lock_waist: bool, dtype: Any, limit_factor: float = 1.0
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The G1 joint limit box and the waist-lock mask.
 
     Args:
         lock_waist: 27-DoF mode: the mask is 0 on waist roll and pitch (held at 0 rad).
         dtype: Array dtype.
+        limit_factor: The box is this centred fraction of each joint's range
+            (``G1Embodiment.soft_bounds``; 1.0: the MJCF limits).
 
     Returns:
-        ``(lower, upper, lock)``, each (29,): limits in rad (``G1Embodiment.pos_lower/upper``) and
-        1/0 per joint.
+        ``(lower, upper, lock)``, each (29,): limits in rad and 1/0 per joint.
     """
     g = embodiment.g1()
+    lower, upper = g.soft_bounds(limit_factor)
     lock = np.ones(embodiment.NUM_JOINTS)
     if lock_waist:
         for name in embodiment.LOCKED_WAIST_JOINTS:
             lock[embodiment.JOINT_NAMES.index(name)] = 0.0
-    return jnp.asarray(g.pos_lower, dtype), jnp.asarray(g.pos_upper, dtype), jnp.asarray(lock, dtype)
+    return jnp.asarray(lower, dtype), jnp.asarray(upper, dtype), jnp.asarray(lock, dtype)
 
 
 def project_joints(q: jax.Array, lower: jax.Array, upper: jax.Array, lock: jax.Array) -> jax.Array:

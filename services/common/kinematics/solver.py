@@ -134,6 +134,10 @@ class SolverOptions:
     """The step decays on a cosine to this fraction of its start."""
     lock_waist: bool = True
     """27-DoF mode: waist roll and pitch held at zero (paper §III-C)."""
+    limit_factor: float = 1.0
+    """Joint angles stay within this centred fraction of each joint's range: 1.0 (the MJCF limits)
+    for retargeting; the prior's F_post uses the gateway's soft limit, so that a reference never
+    holds a joint where the robot cannot be sent."""
     optimise_scale: bool = True
     """Optimise the link-length scale (retargeting); False keeps ``log_scale0`` (F_post)."""
     warmup_steps: int = 0
@@ -366,7 +370,7 @@ def _solve(
     options: SolverOptions,
 ) -> tuple[TrackingVars, jax.Array]:
     _TRACES["solve"] += 1  # runs only while tracing
-    lower, upper, lock = optim.joint_box(options.lock_waist, init.q.dtype)
+    lower, upper, lock = optim.joint_box(options.lock_waist, init.q.dtype, options.limit_factor)
     vel_limit = jnp.asarray(embodiment.g1().vel_limit, dtype=init.q.dtype)
     frames = jnp.maximum(jnp.sum(problem.mask), 1.0)
 

@@ -100,10 +100,17 @@ class PostConfig:
     contact flicker does not shake the root."""
     options: solver.SolverOptions = field(
         default_factory=lambda: solver.SolverOptions(
-            iterations=200, optimise_scale=False, lr_q=0.05, lr_root_pos=0.02
+            iterations=200,
+            optimise_scale=False,
+            lr_q=0.05,
+            lr_root_pos=0.02,
+            limit_factor=emb.TARGET_SOFT_LIMIT_FACTOR,
         )
     )
-    """Solver settings."""
+    """Solver settings. The joint box is the gateway's soft limit: the demo prior's references held
+    the ankle roll at its MJCF limit (±0.262 rad, beyond the gateway's ±0.236) on 44–75 % of their
+    frames and Deep Squat's ankle pitch at −0.873 rad (gateway: −0.803) on a third, so a policy was
+    rewarded for joint angles the robot is never sent."""
 
 
 def foot_contacts(
@@ -260,7 +267,7 @@ def features_to_trajectories(
             cfg.options,
         )
         rot = solver.root_rotation(problem, out)
-        q = np.clip(np.asarray(out.q, np.float64), g.pos_lower, g.pos_upper)
+        q = np.clip(np.asarray(out.q, np.float64), *g.soft_bounds(cfg.options.limit_factor))
         pos = np.asarray(out.root_pos, np.float64)
         for i, r in enumerate(rows):
             quat = mat_to_quat_np(rot[i, :N])

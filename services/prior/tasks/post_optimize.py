@@ -125,6 +125,9 @@ class PostOptConfig:
     """The step decays on a cosine to this fraction of its start."""
     lock_waist: bool = True
     """27-DoF mode: waist roll and pitch held at zero (paper §III-C, as F_post)."""
+    limit_factor: float = emb.TARGET_SOFT_LIMIT_FACTOR
+    """Joint angles stay within this centred fraction of each range: the gateway's soft limit, as
+    F_post (a reference never holds a joint where the robot's commands are clamped)."""
     sdf_margin_m: float = 0.04
     """λ of d(x, λ): the obstacle cost is zero beyond it; 1 cm above the filters' β = 0.03 m."""
     buckets: tuple[int, ...] = (64, 128, MAX_FRAMES)
@@ -153,6 +156,7 @@ class _Static:
     lr_root_rot: float
     final_lr_fraction: float
     lock_waist: bool
+    limit_factor: float
 
 
 def _sole_offsets() -> np.ndarray:
@@ -217,7 +221,7 @@ def _optimize(a: dict, w: dict, margin: jax.Array, tree: KinematicTree, static: 
     The whole program holds one FK graph (inside the scan), so it compiles in about the time the
     FK's gradient takes; the reference (keypoints, contacts) comes in as data.
     """
-    lower, upper, lock = optim.joint_box(static.lock_waist, a["q0"].dtype)
+    lower, upper, lock = optim.joint_box(static.lock_waist, a["q0"].dtype, static.limit_factor)
     frames = jnp.maximum(jnp.sum(a["mask"]), 1.0)
     per_clip = jnp.maximum(jnp.sum(a["mask"], axis=1), 1.0)
 
@@ -384,7 +388,13 @@ def post_optimize(
                 f"{inst.num_frames} at {inst.fps:g}",
             )
     static = _Static(
-        cfg.iterations, cfg.lr_q, cfg.lr_root_pos, cfg.lr_root_rot, cfg.final_lr_fraction, cfg.lock_waist
+        cfg.iterations,
+        cfg.lr_q,
+        cfg.lr_root_pos,
+        cfg.lr_root_rot,
+        cfg.final_lr_fraction,
+        cfg.lock_waist,
+        cfg.limit_factor,
     )
     g = emb.g1()
     results: list[PostOptResult] = []
@@ -410,7 +420,7 @@ def post_optimize(
         q, root_pos, root_rot, before, after, _ = _optimize(
             batch, w, jnp.asarray(cfg.sdf_margin_m, jnp.float32), g1_tree(), static
         )
-        q = np.clip(np.asarray(q, np.float64), g.pos_lower, g.pos_upper)
+        q = np.clip(np.asarray(q, np.float64), *g.soft_bounds(cfg.limit_factor))
         root_pos, root_rot = np.asarray(root_pos, np.float64), np.asarray(root_rot, np.float64)
         for i, r in enumerate(rows):
             T, inst, src = trajectories[r].num_frames, instances[r], trajectories[r]

@@ -92,6 +92,24 @@ def test_unreachable_targets_still_respect_limits() -> None:
     assert ((qs >= g.pos_lower - 1e-6) & (qs <= g.pos_upper + 1e-6)).all()
 
 
+def test_a_limit_factor_keeps_joints_inside_the_soft_box() -> None:
+    B, L = 1, 32
+    q, root, R = _known_motion(B, L, seed=2)
+    g = emb.g1()
+    lo, hi = g.soft_bounds(0.9)
+    assert ((q < lo) | (q > hi)).any()  # the motion itself leaves the soft box
+    target, _ = frame_poses(FRAMES, root, mat_to_quat_np(R), q)
+    out, _ = solver.solve(
+        _problem(B, L, target, R, np.ones((B, L))),
+        _init(B, L, root),
+        options=solver.SolverOptions(iterations=50, optimise_scale=False, limit_factor=0.9),
+    )
+    qs = np.asarray(out.q)
+    assert ((qs >= lo - 1e-6) & (qs <= hi + 1e-6)).all()
+    i = emb.JOINT_NAMES.index("left_ankle_roll_joint")
+    np.testing.assert_allclose(hi[i], 0.9 * g.pos_upper[i], atol=1e-9)  # a symmetric range
+
+
 def test_compiles_once_per_bucket_shape() -> None:
     B, L = 2, 32
     opts = solver.SolverOptions(iterations=5)
