@@ -192,6 +192,10 @@ class UnitreeBridge:
             self.link.reader(um.INSPIRE_STATE_TOPIC, MotorStates_, self._on_hand_state)
         self.link.raw_reader(um.LOWSTATE_TOPIC, LowState_, self._on_lowstate)
         self._session = session
+        self._pub_lock = threading.Lock()
+        """Held around every state put and by ``close``: the DDS listener thread must not put while
+        the publisher is undeclared (zenoh raises ``Already borrowed``)."""
+        self._closed = False
         self._state_pub = session.declare_publisher(self.keys.state, **STATE_QOS)
         self._subs = [
             subscribe_bytes(session, self.keys.cmd, self._on_cmd),
@@ -236,7 +240,10 @@ class UnitreeBridge:
             state.seq = self._seq
             self._seq_tick[self._seq % _RING] = (self._seq, tick)
             self._q_meas = state.q
-        self._state_pub.put(encode_state(state))
+        with self._pub_lock:
+            if self._closed:
+                return
+            self._state_pub.put(encode_state(state))
         self.states_forwarded += 1
 
     def _on_hand_state(self, msg: MotorStates_) -> None:
@@ -397,6 +404,8 @@ class UnitreeBridge:
     def close(self) -> None:
         """Stop, undeclare the Zenoh entities, leave the DDS domain (the session stays open)."""
         self.stop()
+        with self._pub_lock:  # no state put is in flight after this, and none starts
+            self._closed = True
         for sub in self._subs:
             sub.undeclare()
         self._state_pub.undeclare()
