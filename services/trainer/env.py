@@ -232,8 +232,7 @@ class G1TrackingEnv(VecEnv):
         mid, half = (robot.pos_upper + robot.pos_lower) / 2, (robot.pos_upper - robot.pos_lower) / 2
         f = self.env_cfg.soft_limit_factor
         self._limits = (torch.tensor(mid - f * half), torch.tensor(mid + f * half))
-        g = self.env_cfg.target_limit_factor
-        self._target_bounds = (mid - g * half, mid + g * half)
+        self._target_bounds = robot.soft_bounds(self.env_cfg.target_limit_factor)
         speed = self.env_cfg.target_speed_factor
         self._max_target_step = None if speed is None else speed * robot.vel_limit / self.env_cfg.control_hz
         self._effort = torch.tensor(robot.effort_limit)
