@@ -29,6 +29,7 @@ __all__ = [
     "EXTRA_FRAMES",
     "FEATURE_KEYPOINTS",
     "FEATURE_KEYPOINT_NAMES",
+    "FOOT_EDGE_POINTS",
     "FOOT_SOLE_POINTS",
     "JOINT_NAMES",
     "LOCKED_WAIST_JOINTS",
@@ -234,6 +235,14 @@ FOOT_SOLE_POINTS: dict[str, tuple[float, float, float]] = {
 }
 """Heel and toe points on the sole in the ``*_ankle_roll_link`` frame, metres: the ends of the
 Menagerie ``foot_box`` collider (centre x 0.04 ± half-length 0.09, bottom z -0.029 - 0.008)."""
+
+FOOT_EDGE_POINTS: dict[str, tuple[float, float, float]] = {
+    "plus_y": (0.04, 0.03, -0.037),
+    "minus_y": (0.04, -0.03, -0.037),
+}
+"""The two side edges of the sole, mid-foot, in the ``*_ankle_roll_link`` frame, metres: the
+Menagerie ``foot_box`` collider's half-width 0.03 either side of its centre line. With
+``FOOT_SOLE_POINTS`` they span the sole; a flat grounded foot holds both at the same height."""
 
 R_FEATURE_WORLD = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 """Rotation taking start-frame (z up, facing +x, y left) vectors into the HumanML3D feature frame

@@ -152,3 +152,27 @@ def test_inputs_are_checked(clip: RobotTrajectory, samples: dict[str, TaskSample
         post_optimize([clip], [longer])
     with pytest.raises(InvalidInput, match="sdf_frames"):
         post_optimize([clip], [samples["pick"].instance], sdf_frames=("left_knee_link",))
+
+
+def _grounded_roll_deg(t: RobotTrajectory) -> np.ndarray:
+    from services.common.kinematics.keypoints import frame_poses
+
+    feet = ("left_ankle_roll_link", "right_ankle_roll_link")
+    pos, rot = frame_poses(feet, t.root_pos, t.root_quat, t.joint_pos, engine="mujoco")
+    return np.degrees(np.abs(np.arcsin(rot[..., 2, 1])))[pos[..., 2] < 0.08]
+
+
+def test_grounded_feet_are_levelled(clip: RobotTrajectory, samples: dict[str, TaskSample]) -> None:
+    # The same clip with both ankles rolled 0.2 rad: the feet on their edges, the legs' keypoints
+    # unchanged (the ankle-roll joint turns the foot about the ankle keypoint).
+    q = clip.joint_pos.copy()
+    for side in ("left", "right"):
+        q[:, emb.JOINT_NAMES.index(f"{side}_ankle_roll_joint")] = 0.2
+    rolled = dataclasses.replace(clip, joint_pos=q)
+    out = post_optimize(
+        [rolled], [samples["pick"].instance], [TASKS["pick"].post_weights], [TASKS["pick"].sdf_frames]
+    )[0]
+    before, after = _grounded_roll_deg(rolled), _grounded_roll_deg(out.trajectory)
+    assert np.median(before) > 8.0
+    assert np.median(after) < 3.0, f"grounded-foot roll median {np.median(after):.1f} deg"
+    assert out.cost_after["foot_roll"] < 0.2 * out.cost_before["foot_roll"]

@@ -17,8 +17,10 @@ __all__ = [
     "contact_foot_height",
     "first_difference",
     "floor_penetration",
+    "foot_roll",
     "foot_slip",
     "ground_slip",
+    "grounded_gate",
     "joint_velocity_limit",
     "obstacle_clearance",
     "pair_distance",
@@ -189,6 +191,46 @@ def contact_foot_height(feet: jax.Array, contact: jax.Array, mask: jax.Array, we
     """
     low = jnp.min(feet[..., 2], axis=-1)
     return weight * low * contact * mask[..., None]
+
+
+def grounded_gate(feet: jax.Array, contact: jax.Array, height: float, softness: float = 0.01) -> jax.Array:
+    """1 for a foot that should stand on its sole: in contact, or with its lowest point near the floor.
+
+    The gate is the larger of the source contact and a sigmoid of the lowest sole point's height
+    around ``height``; it carries no gradient, so an optimiser cannot escape a cost it gates by
+    lifting the foot.
+
+    Args:
+        feet: (B, L, F, P, 3) sole points.
+        contact: (B, L, F) source contacts (zeros when there are none).
+        height: Height of the lowest point below which a foot counts as grounded, m.
+        softness: Width of the height gate, m.
+
+    Returns:
+        (B, L, F) gate in [0, 1].
+    """
+    low = jnp.min(feet[..., 2], axis=-1)
+    return jax.lax.stop_gradient(jnp.maximum(contact, jax.nn.sigmoid((height - low) / softness)))
+
+
+def foot_roll(edges: jax.Array, gate: jax.Array, mask: jax.Array, weight: float) -> jax.Array:
+    """Sideways tilt of a grounded sole: the sine of its roll about the foot's long axis.
+
+    Heel and toe points lie on the sole's centre line, so costs on them alone leave a grounded
+    foot free to roll onto its edge; this residual levels the line across the sole.
+
+    Args:
+        edges: (B, L, F, 2, 3) the +y and -y edge points of F soles (``FOOT_EDGE_POINTS``).
+        gate: (B, L, F) which feet should be flat (``grounded_gate``).
+        mask: (B, L) real frames.
+        weight: Cost weight.
+
+    Returns:
+        (B, L, F) residual, sin(roll).
+    """
+    d = edges[..., 0, :] - edges[..., 1, :]
+    width = jnp.sqrt(jnp.sum(d * d, axis=-1) + 1e-12)
+    return weight * d[..., 2] / width * gate * mask[..., None]
 
 
 def floor_penetration(points: jax.Array, mask: jax.Array, weight: float) -> jax.Array:

@@ -10,7 +10,7 @@ rotation vector applied on top of the warm-start root orientation ``root_rot0`` 
 so outputs have zero violations. The 27-DoF mode holds waist roll and pitch at zero.
 The loop is the shared projected Adam with a cosine-decayed step (``kinematics.optim``). Optionally
 (``SolverOptions.warmup_steps``) it starts from a per-frame Gauss-Newton solve of the per-frame
-costs (absolute keypoints, posture, floor, contact height) with hard limits by an active set, so
+costs (absolute keypoints, posture, floor, contact height, foot roll) with hard limits by an active set, so
 that Adam only has to add what couples frames (foot slip, smoothness, speed limits).
 Keypoints and sole points come from ``point_fk`` (analytic gradient and Jacobian).
 """
@@ -26,6 +26,7 @@ import jax.scipy.linalg
 import numpy as np
 
 from protos import embodiment
+from protos.motion import FOOT_CONTACT_HEIGHT_M
 from protos.rotations import rot_z_np
 from services.common.kinematics import costs, optim
 from services.common.kinematics.point_fk import point_jacobian, point_positions
@@ -75,6 +76,7 @@ def so3_exp(w: jax.Array) -> jax.Array:
             "foot_slip",
             "ground_slip",
             "contact_height",
+            "foot_roll",
             "floor",
             "smooth_q",
             "smooth_root",
@@ -102,6 +104,9 @@ class TrackingWeights:
     whatever the source contacts (``costs.ground_slip``); 0 leaves it out."""
     contact_height: float = 1.0
     """Feet in contact rest on the floor."""
+    foot_roll: float = 0.5
+    """Grounded feet stand on their soles, not on an edge: sin(roll) of each sole in contact or
+    with its lowest point below ``protos.motion.FOOT_CONTACT_HEIGHT_M`` (``costs.foot_roll``)."""
     floor: float = 10.0
     """Sole points below the floor."""
     smooth_q: float = 0.3
@@ -215,16 +220,31 @@ class TrackingVars:
     log_scale: jax.Array
 
 
+_EDGE_WIDTH_M = float(
+    np.linalg.norm(np.subtract(embodiment.FOOT_EDGE_POINTS["plus_y"], embodiment.FOOT_EDGE_POINTS["minus_y"]))
+)
+"""Distance between a sole's two edge points, m."""
+
+
 def _sole_offsets() -> np.ndarray:
     return np.array([embodiment.FOOT_SOLE_POINTS["heel"], embodiment.FOOT_SOLE_POINTS["toe"]])
 
 
+def _edge_offsets() -> np.ndarray:
+    return np.array([embodiment.FOOT_EDGE_POINTS["plus_y"], embodiment.FOOT_EDGE_POINTS["minus_y"]])
+
+
 def _points(frames: tuple[str, ...]) -> tuple[tuple[str, tuple[float, float, float]], ...]:
-    """The tracked frames, then heel and toe of the left and right sole (``FOOT_SOLE_POINTS``)."""
+    """The tracked frames, then the soles' points of the left and right foot.
+
+    Heel and toe (``FOOT_SOLE_POINTS``) of each foot, then the +y and -y edges of each
+    (``FOOT_EDGE_POINTS``).
+    """
     sole = [
         (f"{side}_ankle_roll_link", (float(off[0]), float(off[1]), float(off[2])))
+        for offsets in (_sole_offsets(), _edge_offsets())
         for side in ("left", "right")
-        for off in _sole_offsets()
+        for off in offsets
     ]
     return (*((f, (0.0, 0.0, 0.0)) for f in frames), *sole)
 
@@ -247,9 +267,11 @@ def _loss_terms(
         v.root_pos.reshape(B * L, 3),
         root_rot.reshape(B * L, 3, 3),
         v.q.reshape(B * L, -1),
-    ).reshape(B, L, K + 4, 3)
+    ).reshape(B, L, K + 8, 3)
     robot = flat[:, :, :K]
-    feet = flat[:, :, K:].reshape(B, L, 2, 2, 3)
+    feet = flat[:, :, K : K + 4].reshape(B, L, 2, 2, 3)
+    edges = flat[:, :, K + 4 :].reshape(B, L, 2, 2, 3)
+    grounded = costs.grounded_gate(feet, p.contact, FOOT_CONTACT_HEIGHT_M)
     target = p.target * jnp.exp(v.log_scale)[p.scale_index][:, None, None, None]
     rot_flat = root_rot.reshape(B, L, 9)
     return {
@@ -263,7 +285,8 @@ def _loss_terms(
             feet, p.mask, p.fps, w.ground_slip, options.ground_slip_height_m, options.ground_slip_speed_mps
         ),
         "contact_height": costs.contact_foot_height(feet, p.contact, p.mask, w.contact_height),
-        "floor": costs.floor_penetration(feet.reshape(B, L, -1, 3), p.mask, w.floor),
+        "foot_roll": costs.foot_roll(edges, grounded, p.mask, w.foot_roll),
+        "floor": costs.floor_penetration(flat[:, :, K:], p.mask, w.floor),
         "smooth_q": costs.smoothness(v.q, p.mask, w.smooth_q),
         "smooth_root": costs.smoothness(jnp.concatenate([v.root_pos, rot_flat], -1), p.mask, w.smooth_root),
         "velocity": costs.joint_velocity_limit(v.q, vel_limit, p.fps, p.mask, w.velocity),
@@ -309,7 +332,7 @@ def _warm_start(
     posture2 = jnp.broadcast_to(((w.posture * mask) ** 2)[:, None], (N, V - 6)) * lock
     diag = jnp.concatenate([jnp.zeros((N, 6), dt), posture2], 1) + options.warmup_damping
     R0 = p.root_rot0.reshape(N, 3, 3)
-    jac_t = jnp.broadcast_to(jnp.eye(3, dtype=dt), (N, K + 4, 3, 3))
+    jac_t = jnp.broadcast_to(jnp.eye(3, dtype=dt), (N, K + 8, 3, 3))
 
     def step(
         _: jax.Array, c: tuple[jax.Array, jax.Array, jax.Array]
@@ -321,22 +344,38 @@ def _warm_start(
         jac_r = jnp.swapaxes(
             jnp.cross(jnp.swapaxes(R, -1, -2)[:, None], (pos - root_pos[:, None])[:, :, None]), -1, -2
         )
-        J = jnp.concatenate([jac_t, jac_r, jac_q * lock], -1)  # (N, K + 4, 3, V)
+        J = jnp.concatenate([jac_t, jac_r, jac_q * lock], -1)  # (N, K + 8, 3, V)
         err = pos[:, :K] - target
         wk = kw
         if options.robust_delta_m > 0:
             wk = wk * costs.robust_factor(jnp.sqrt(jnp.sum(err * err, -1) + 1e-12), options.robust_delta_m)
-        sole_z, J_z = pos[:, K:, 2], J[:, K:, 2]
-        fw = floor_w * (sole_z < 0)
-        low = jnp.argmin(sole_z.reshape(N, 2, 2), -1)[..., None]
-        z_low = jnp.take_along_axis(sole_z.reshape(N, 2, 2), low, -1)[..., 0]
-        J_low = jnp.take_along_axis(J_z.reshape(N, 2, 2, V), low[..., None], 2)[:, :, 0]
-        r = jnp.concatenate([(err * wk[..., None]).reshape(N, 3 * K), fw * sole_z, contact_w * z_low], 1)
+        all_z, J_all = pos[:, K:, 2], J[:, K:, 2]
+        fw = floor_w * (all_z < 0)
+        sole_z, J_z = pos[:, K : K + 4, 2].reshape(N, 2, 2), J[:, K : K + 4, 2].reshape(N, 2, 2, V)
+        low = jnp.argmin(sole_z, -1)[..., None]
+        z_low = jnp.take_along_axis(sole_z, low, -1)[..., 0]
+        J_low = jnp.take_along_axis(J_z, low[..., None], 2)[:, :, 0]
+        # Foot roll, linearised as (z₊ − z₋) / width (the edges' distance is fixed by the foot).
+        edge_z, J_e = pos[:, K + 4 :, 2].reshape(N, 2, 2), J[:, K + 4 :, 2].reshape(N, 2, 2, V)
+        grounded = costs.grounded_gate(
+            pos[:, K : K + 4].reshape(1, N, 2, 2, 3), p.contact.reshape(1, N, 2), FOOT_CONTACT_HEIGHT_M
+        )[0]
+        roll_w = grounded * (w.foot_roll * mask)[:, None] / _EDGE_WIDTH_M
+        r = jnp.concatenate(
+            [
+                (err * wk[..., None]).reshape(N, 3 * K),
+                fw * all_z,
+                contact_w * z_low,
+                roll_w * (edge_z[..., 0] - edge_z[..., 1]),
+            ],
+            1,
+        )
         Jr = jnp.concatenate(
             [
                 (J[:, :K] * wk[..., None, None]).reshape(N, 3 * K, V),
-                fw[..., None] * J_z,
+                fw[..., None] * J_all,
                 contact_w[..., None] * J_low,
+                roll_w[..., None] * (J_e[:, :, 0] - J_e[:, :, 1]),
             ],
             1,
         )

@@ -77,6 +77,7 @@ class PostConfig:
             floor=10.0,
             foot_slip=10.0,
             contact_height=10.0,
+            foot_roll=3.0,
         )
     )
     """Costs: keypoint tracking dominates (the targets are robot keypoints already); a grounded
@@ -84,7 +85,9 @@ class PostConfig:
     Measured on a real G1 lifting clip (60 frames): foot_slip 3 leaves the grounded feet sliding
     at 0.18 m/s on average, 10 at 0.05 m/s; on 4 demo-prior punches, contact_height 3 leaves the
     lowest sole within 2 cm of the floor on 83-98.5 % of frames, 10 on 99.5-100 %; the former
-    floor and foot_slip of 1.0 let clips hover (issue 15)."""
+    floor and foot_slip of 1.0 let clips hover (issue 15). A grounded sole is held level
+    (``foot_roll``): without it the demo prior's references stood on the edges of their feet
+    (grounded-foot roll median 20°, ``scripts/foot_roll.py``)."""
     constraint_weight: float = 30.0
     """Per-keypoint weight of a constrained (frame, keypoint) entry; a decoded one weighs 1 (its
     square, 900, is what one constraint entry counts against one decoded keypoint in the loss).

@@ -101,6 +101,9 @@ class PostOptWeights:
     """Inter-hand distance onto the box width (appendix: Deep Squat & Pick)."""
     foot_slip: float = 1.0
     """Horizontal sole motion while a foot is in contact."""
+    foot_roll: float = 1.0
+    """sin(roll) of a grounded sole (in contact, or lowest point below ``FOOT_CONTACT_HEIGHT_M``):
+    a grounded foot stands on its sole, not on an edge (``costs.foot_roll``)."""
     foot_distance: float = 1.0
     """Change of the inter-foot distance (from frame 0) while both feet are in contact."""
     floor: float = 10.0
@@ -163,6 +166,10 @@ def _sole_offsets() -> np.ndarray:
     return np.array([emb.FOOT_SOLE_POINTS["heel"], emb.FOOT_SOLE_POINTS["toe"]])
 
 
+def _edge_offsets() -> np.ndarray:
+    return np.array([emb.FOOT_EDGE_POINTS["plus_y"], emb.FOOT_EDGE_POINTS["minus_y"]])
+
+
 def _terms(v: dict, a: dict, w: dict, tree: KinematicTree, margin: jax.Array) -> dict[str, jax.Array]:
     """Every residual at variables ``v`` given the problem arrays ``a`` (``_arrays``)."""
     root_rot = a["root_rot0"] @ so3_exp(v["root_rotvec"])
@@ -170,9 +177,14 @@ def _terms(v: dict, a: dict, w: dict, tree: KinematicTree, margin: jax.Array) ->
     kp = tree.frame_indices(list(_FEATURE_FRAMES))
     mask = a["mask"]
     B, L = mask.shape
-    feet = pos[:, :, tree.frame_indices(list(_FEET)), None, :] + jnp.einsum(
-        "blfij,pj->blfpi", rot[:, :, tree.frame_indices(list(_FEET))], jnp.asarray(_sole_offsets(), pos.dtype)
+    foot_idx = tree.frame_indices(list(_FEET))
+    feet = pos[:, :, foot_idx, None, :] + jnp.einsum(
+        "blfij,pj->blfpi", rot[:, :, foot_idx], jnp.asarray(_sole_offsets(), pos.dtype)
     )
+    edges = pos[:, :, foot_idx, None, :] + jnp.einsum(
+        "blfij,pj->blfpi", rot[:, :, foot_idx], jnp.asarray(_edge_offsets(), pos.dtype)
+    )
+    grounded = costs.grounded_gate(feet, a["ref_contact"], FOOT_CONTACT_HEIGHT_M)
     wrists = pos[:, :, tree.frame_indices(list(_WRISTS))].reshape(B, L, -1)
     sdf_pts = pos[:, :, tree.frame_indices(list(SDF_FRAMES))]
     pa = pos[:, :, tree.frame_indices([p for p, _ in DISTANCE_PAIRS])]
@@ -209,7 +221,10 @@ def _terms(v: dict, a: dict, w: dict, tree: KinematicTree, margin: jax.Array) ->
         "foot_distance": costs.pair_distance(
             ankles[:, :, :1], ankles[:, :, 1:], d_feet, both[..., None], w["foot_distance"]
         ),
-        "floor": costs.floor_penetration(feet.reshape(B, L, -1, 3), mask, w["floor"]),
+        "foot_roll": costs.foot_roll(edges, grounded, mask, w["foot_roll"]),
+        "floor": costs.floor_penetration(
+            jnp.concatenate([feet, edges], 3).reshape(B, L, -1, 3), mask, w["floor"]
+        ),
         "velocity": costs.joint_velocity_limit(v["q"], a["vel_limit"], a["fps"], mask, w["velocity"]),
     }
 

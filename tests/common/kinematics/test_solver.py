@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -137,3 +139,58 @@ def test_so3_exp_is_a_rotation_and_smooth_at_zero() -> None:
     R = np.asarray(solver.so3_exp(w))
     np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
     np.testing.assert_allclose(np.asarray(solver.so3_exp(jnp.zeros(3))), np.eye(3), atol=1e-7)
+
+
+def _rolled_stance(L: int, roll: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Standing still at the default pose with both ankles rolled by ``roll``, the low edge 2 mm up."""
+    g = emb.g1()
+    q = np.tile(g.lock_waist(g.default_pos), (1, L, 1))
+    for side in ("left", "right"):
+        q[..., emb.JOINT_NAMES.index(f"{side}_ankle_roll_joint")] = roll
+    R = rot_z_np(np.zeros((1, L)))
+    root = np.tile([0.0, 0.0, 0.8], (1, L, 1))
+    feet = ("left_ankle_roll_link", "right_ankle_roll_link")
+    pos, rot = frame_poses(feet, root, mat_to_quat_np(R), q, engine="mujoco")
+    pts = [*emb.FOOT_SOLE_POINTS.values(), *emb.FOOT_EDGE_POINTS.values()]
+    low = min(float((pos[0, 0, f] + rot[0, 0, f] @ np.array(p))[2]) for f in range(2) for p in pts)
+    root[..., 2] += 0.002 - low
+    return q, root, R
+
+
+def _grounded_roll_deg(out: solver.TrackingVars, problem: solver.TrackingProblem) -> np.ndarray:
+    rot = solver.root_rotation(problem, out)
+    feet = ("left_ankle_roll_link", "right_ankle_roll_link")
+    _, r = frame_poses(
+        feet, np.asarray(out.root_pos), mat_to_quat_np(rot), np.asarray(out.q), engine="mujoco"
+    )
+    return np.degrees(np.abs(np.arcsin(r[..., 2, 1])))
+
+
+def test_grounded_feet_stand_on_their_soles_not_on_an_edge() -> None:
+    # Keypoints fix where the ankles are, not how the feet roll about them, and a foot on its edge
+    # is not below the floor: the foot_roll cost is what levels a grounded sole.
+    B, L = 1, 16
+    q, root, R = _rolled_stance(L, 0.2)
+    target, _ = frame_poses(FRAMES, root, mat_to_quat_np(R), q, engine="mujoco")
+    problem = replace(_problem(B, L, target, R, np.ones((B, L))), contact=jnp.ones((B, L, 2)))
+    init = solver.TrackingVars(
+        q=jnp.asarray(q, jnp.float32),
+        root_pos=jnp.asarray(root, jnp.float32),
+        root_rotvec=jnp.zeros((B, L, 3)),
+        log_scale=jnp.zeros(B),
+    )
+    weights = solver.TrackingWeights(posture=0.0, contact_height=0.0, foot_roll=0.5)
+    assert _grounded_roll_deg(init, problem).min() > 11.0
+    # Two feet at sin(0.2) each, weighted 0.5: the cost sees the roll.
+    np.testing.assert_allclose(
+        solver.loss_terms(problem, init, weights)["foot_roll"], 2 * (0.5 * np.sin(0.2)) ** 2, rtol=1e-3
+    )
+    for opts in (
+        solver.SolverOptions(iterations=150, optimise_scale=False),
+        solver.SolverOptions(iterations=150, optimise_scale=False, warmup_steps=4),
+    ):
+        out, _ = solver.solve(problem, init, weights, opts)
+        assert _grounded_roll_deg(out, problem).max() < 1.5
+        rot = solver.root_rotation(problem, out)
+        got, _ = frame_poses(FRAMES, np.asarray(out.root_pos), mat_to_quat_np(rot), np.asarray(out.q))
+        assert np.linalg.norm(got - target, axis=-1).max() < 0.02
