@@ -25,8 +25,7 @@ import numpy as np
 
 from protos import embodiment as emb
 from services.common.kinematics.keypoints import frame_poses
-
-_FEET = ("left_ankle_roll_link", "right_ankle_roll_link")
+from services.prior.tasks.geometry import FOOT_FRAMES
 
 
 def _motions(path: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -47,7 +46,7 @@ def foot_roll(
     root_pos: np.ndarray, root_quat: np.ndarray, joint_pos: np.ndarray, height: float
 ) -> np.ndarray:
     """|roll| in degrees of each grounded foot-frame of one motion, flattened."""
-    pos, rot = frame_poses(_FEET, root_pos, root_quat, joint_pos, engine="mujoco")
+    pos, rot = frame_poses(FOOT_FRAMES, root_pos, root_quat, joint_pos, engine="mujoco")
     roll = np.degrees(np.abs(np.arcsin(np.clip(rot[..., 2, 1], -1.0, 1.0))))  # (T, 2)
     return roll[pos[..., 2] < height]
 
