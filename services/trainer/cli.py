@@ -111,6 +111,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(default: EnvConfig's; 0 = full pushes from the start)",
     )
     tr.add_argument(
+        "--step-clamp-ramp",
+        type=int,
+        nargs=2,
+        metavar=("START", "END"),
+        default=None,
+        help="step-clamp curriculum, policy steps per env: no step clamp before START, the "
+        "gateway's from END, shrinking in between (default: the gateway's clamp from the start)",
+    )
+    tr.add_argument(
         "--goal-lead-s",
         type=float,
         nargs=2,
@@ -201,6 +210,8 @@ def _goal_sampling(args: argparse.Namespace) -> dict[str, Any]:
         out["goal_lead_s"] = tuple(args.goal_lead_s)
     if getattr(args, "push_ramp_steps", None) is not None:
         out["push_ramp_steps"] = args.push_ramp_steps
+    if getattr(args, "step_clamp_ramp", None) is not None:
+        out["step_clamp_ramp_steps"] = tuple(args.step_clamp_ramp)
     return out
 
 
@@ -283,6 +294,7 @@ def _train(args: argparse.Namespace) -> int:
         "references": str(args.references),
         "root_cutoff_hz": args.root_cutoff_hz,
         "target_clamps": args.target_clamps,
+        "step_clamp_ramp": args.step_clamp_ramp,
     }
     paths = export_policy(
         runner.alg.get_policy(),

@@ -59,6 +59,7 @@ from services.trainer.tasks.base import TaskConfig
 __all__ = [
     "CONTROL_SPEC",
     "STATE_SPEC",
+    "STEP_CLAMP_RAMP_LOOSENESS",
     "EnvConfig",
     "G1TrackingEnv",
     "PolicyMode",
@@ -69,6 +70,10 @@ __all__ = [
 PolicyMode = Literal["autonomous", "tracking"]
 """``autonomous``: the paper's policy (no reference input, default-pose actions); ``tracking``: the
 reference-conditioned, residual variant (not the paper's; needs the reference at run time)."""
+
+STEP_CLAMP_RAMP_LOOSENESS = 8.0
+"""At the start of the step-clamp curriculum (``EnvConfig.step_clamp_ramp_steps``) the bound is this
+× the gateway's (knee: 1.6 rad per policy step, more than the exploration noise moves it)."""
 
 
 def policy_observation_terms(
@@ -145,6 +150,13 @@ class EnvConfig:
     """Push curriculum: over the first this many policy steps of every env (its ``curriculum_step``)
     the pushes' velocity grows linearly from 0 to the task's ``push_velocity`` — balance is learnt
     before it is tested. 0 = full pushes from the start (the evaluation's)."""
+    step_clamp_ramp_steps: tuple[int, int] | None = None
+    """Step-clamp curriculum ``(start, end)``, in policy steps of every env (its ``curriculum_step``):
+    before ``start`` the step clamp is off (the soft limits stay), from ``start`` to ``end`` its
+    bound shrinks geometrically from :data:`STEP_CLAMP_RAMP_LOOSENESS` × the gateway's to the
+    gateway's, and from ``end`` on it is the gateway's — what the robot is sent. Standing is learnt
+    without the clamp (it slows it: docs/benchmarks.md), the clamp is learnt before the run ends.
+    None = the gateway's clamp from the first step (the evaluation's)."""
 
     def __post_init__(self) -> None:
         """Reject settings that cannot be sampled or run.
@@ -160,6 +172,16 @@ class EnvConfig:
             raise InvalidInput("goal_lead_s", f"must be 0 < lo <= hi, got ({lo}, {hi})")
         if self.push_ramp_steps < 0:
             raise InvalidInput("push_ramp_steps", f"must be >= 0, got {self.push_ramp_steps}")
+        if self.step_clamp_ramp_steps is not None:
+            start, end = self.step_clamp_ramp_steps
+            if self.target_speed_factor is None:
+                raise InvalidInput(
+                    "step_clamp_ramp_steps", "needs a step clamp (target_speed_factor is None)"
+                )
+            if not 0 <= start <= end:
+                raise InvalidInput(
+                    "step_clamp_ramp_steps", f"must be 0 <= start <= end, got ({start}, {end})"
+                )
         if not 0.0 < self.target_limit_factor <= 1.0:
             raise InvalidInput("target_limit_factor", f"must be in (0, 1], got {self.target_limit_factor}")
         if self.target_speed_factor is not None and not self.target_speed_factor > 0.0:
@@ -335,9 +357,10 @@ class G1TrackingEnv(VecEnv):
             target[:, self.action_idx] = self.bank.joint_pos[self._ref_index(1)][:, self.action_idx]
         target[:, self.action_idx] += self._action_scales * a[:, : len(self.action_idx)]
         desired = target.copy()
-        if self._max_target_step is not None:  # the gateway's order: step clamp, then the limits
+        bound = self.target_step_bound()
+        if bound is not None:  # the gateway's order: step clamp, then the limits
             prev = self._last_target
-            np.clip(target, prev - self._max_target_step, prev + self._max_target_step, out=target)
+            np.clip(target, prev - bound, prev + bound, out=target)
         np.clip(target, *self._target_bounds, out=target)
         self.target_excess = desired - target
         alpha = min(1.0, 1.0 / (self.hz * cfg.hand_time_constant_s))
@@ -647,6 +670,23 @@ class G1TrackingEnv(VecEnv):
             *dr.mass_scale, 2
         )
         m.body_ipos[self._torso] = self._base_ipos[self._torso] + self.rng.uniform(-1, 1, 3) * dr.com_offset_m
+
+    def target_step_bound(self) -> np.ndarray | None:
+        """Per joint, how far a target may move in this step, rad (None: no step clamp now).
+
+        The gateway's bound, or under ``step_clamp_ramp_steps`` none before its start and a
+        geometrically shrinking multiple of it up to its end.
+        """
+        bound, ramp = self._max_target_step, self.env_cfg.step_clamp_ramp_steps
+        if bound is None or ramp is None:
+            return bound
+        start, end = ramp
+        if self.curriculum_step < start:
+            return None
+        if self.curriculum_step >= end:
+            return bound
+        u = (self.curriculum_step - start) / (end - start)
+        return bound * STEP_CLAMP_RAMP_LOOSENESS ** (1.0 - u)
 
     def push_scale(self) -> float:
         """Share of the task's push velocity the pushes have now (the curriculum, 1 without one)."""

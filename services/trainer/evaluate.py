@@ -107,7 +107,12 @@ def evaluate_policy(
             "start_lead_s", f"needs a task with an interaction time and a value > 0 ({task.name})"
         )
     cfg = replace(
-        env_cfg or EnvConfig(), adaptive_sampling=False, randomize=True, mode=mode, push_ramp_steps=0
+        env_cfg or EnvConfig(),
+        adaptive_sampling=False,
+        randomize=True,
+        mode=mode,
+        push_ramp_steps=0,
+        step_clamp_ramp_steps=None,
     )
     module = torch.jit.load(str(policy_dir / meta.policy_file), map_location=cfg.device).eval()
     if start_lead_s is not None:
