@@ -25,6 +25,7 @@ MAX_LEAD_S = 30.0
 TrainerTaskName = Literal[(*TASK_NAMES, "none")]  # type: ignore[valid-type]
 """A trainer task: one of ``protos.tasks.TASK_NAMES`` or ``none`` (an enum in the schema)."""
 LeadS = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=MAX_LEAD_S)]
+StepCount = Annotated[int, Field(ge=0, le=10_000_000)]
 PhysicsBackendName = Literal["mujoco", "mjx", "warp"]
 """The trainer env's physics backends (``services.trainer.physics``), default first."""
 
@@ -60,6 +61,10 @@ class TrainJobRequest(BaseModel):
     push_ramp_steps: int | None = Field(default=None, ge=0, le=10_000_000)
     """Push curriculum: policy steps per env over which pushes grow from 0 to the task's velocity
     (default: the env's, 0: full pushes from the start; the evaluation always pushes fully)."""
+    step_clamp_ramp_steps: tuple[StepCount, StepCount] | None = None
+    """Step-clamp curriculum (start, end), policy steps per env: no target step clamp before start,
+    the gateway's from end, shrinking in between (default: the gateway's clamp from the first step;
+    the evaluation always clamps as the gateway does)."""
     root_cutoff_hz: float | None = Field(default=None, gt=0.0, le=100.0, allow_inf_nan=False)
     """Low-pass cutoff of the references' pelvis position and orientation, Hz (default: the
     joints' 8 Hz; 2 Hz calms the prior's pelvis wobble, docs/trainer.md)."""
@@ -81,6 +86,13 @@ class TrainJobRequest(BaseModel):
     def _lead(cls, value: tuple[float, float] | None) -> tuple[float, float] | None:
         if value is not None and not 0.0 < value[0] <= value[1] <= 30.0:
             raise ValueError(f"must be 0 < lo <= hi <= 30, got {list(value)}")
+        return value
+
+    @field_validator("step_clamp_ramp_steps")
+    @classmethod
+    def _ramp(cls, value: tuple[int, int] | None) -> tuple[int, int] | None:
+        if value is not None and not value[0] <= value[1]:
+            raise ValueError(f"must be start <= end, got {list(value)}")
         return value
 
     @model_validator(mode="after")

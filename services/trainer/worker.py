@@ -75,6 +75,9 @@ class TrainHandler:
             goal["goal_lead_s"] = (float(p["goal_lead_s"][0]), float(p["goal_lead_s"][1]))
         if p.get("push_ramp_steps") is not None:
             goal["push_ramp_steps"] = int(p["push_ramp_steps"])
+        if p.get("step_clamp_ramp_steps") is not None:
+            start, end = p["step_clamp_ramp_steps"]
+            goal["step_clamp_ramp_steps"] = (int(start), int(end))
         env_cfg = EnvConfig(
             threads=self.threads,
             mode=p.get("mode", "autonomous"),

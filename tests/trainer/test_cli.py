@@ -74,6 +74,11 @@ def test_clamped_share_lists_the_joints_cut_on_at_least_one_percent() -> None:
         (["--task", "punch", "--device", "tpu"], "device"),
         (["--task", "punch", "--desired-kl", "0"], "desired_kl"),
         (["--task", "punch", "--push-ramp-steps", "-1"], "push_ramp_steps"),
+        (["--task", "punch", "--step-clamp-ramp", "9", "3"], "step_clamp_ramp_steps"),
+        (
+            ["--task", "punch", "--step-clamp-ramp", "0", "3", "--target-clamps", "limits"],
+            "step_clamp_ramp_steps",
+        ),
         (["--task", "punch", "--root-cutoff-hz", "0"], "root_cutoff_hz"),
     ],
 )

@@ -12,7 +12,7 @@ import pytest
 import torch
 from rsl_rl.env import VecEnv
 
-from protos.embodiment import DOF27_JOINT_INDICES, g1
+from protos.embodiment import DOF27_JOINT_INDICES, JOINT_NAMES, g1
 from protos.errors import InvalidInput
 from protos.policy import AUTONOMOUS_OBSERVATION, REFERENCE_TERMS
 from protos.robot import StateMsg
@@ -334,6 +334,39 @@ def test_push_curriculum_ramps_and_the_evaluation_pushes_fully(bank: ReferenceBa
         full.close()
     with pytest.raises(InvalidInput, match="push_ramp_steps"):
         EnvConfig(push_ramp_steps=-1)
+
+
+def test_step_clamp_curriculum_is_off_then_tightens_to_the_gateways(bank: ReferenceBank) -> None:
+    """Before the ramp a target jumps as far as the policy asks; inside it the bound shrinks from
+    8× to 1× the gateway's; after it a target moves the gateway's step at most, as on the robot."""
+    task = make_task("punch")
+    env = G1TrackingEnv(task, bank, 2, EnvConfig(randomize=False, step_clamp_ramp_steps=(5, 15)))
+    knee = JOINT_NAMES.index("left_knee_joint")
+    col = list(env.action_idx).index(knee)
+    gateway = env._max_target_step[knee]
+    try:
+        assert env.target_step_bound() is None
+        a = torch.zeros(2, 29)
+        a[:, col] = 2.0  # 0.7 rad from the default knee target: 3.5× the gateway's 0.2 rad step
+        before = env._last_target[:, knee].copy()
+        env.step(a)
+        jump = env._last_target[:, knee] - before
+        assert np.all(jump > 3.0 * gateway) and np.all(env.target_excess[:, knee] == 0.0)
+        env.curriculum_step = 10  # half way: 8^(1/2) × the gateway's
+        assert env.target_step_bound()[knee] == pytest.approx(np.sqrt(8.0) * gateway)
+        env.curriculum_step = 15
+        env.step(torch.zeros(2, 29))
+        before = env._last_target[:, knee].copy()
+        env.step(-a)
+        assert np.allclose(np.abs(env._last_target[:, knee] - before), gateway)
+        assert np.all(env.target_excess[:, knee] < -gateway)
+    finally:
+        env.close()
+    for bad in ((10, 5), (-1, 5)):
+        with pytest.raises(InvalidInput, match="step_clamp_ramp_steps"):
+            EnvConfig(step_clamp_ramp_steps=bad)
+    with pytest.raises(InvalidInput, match="step_clamp_ramp_steps"):
+        EnvConfig(step_clamp_ramp_steps=(0, 5), target_speed_factor=None)
 
 
 def test_the_punch_reach_kernel_is_felt_from_the_rest_pose(bank: ReferenceBank) -> None:

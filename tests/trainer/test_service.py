@@ -107,6 +107,14 @@ def wait_for(what: str, predicate: Any, logs: list[Path]) -> Any:
         ({"task": "punch", "references": "refs", "goal_lead_s": [2.0, 1.0]}, "body.goal_lead_s"),
         ({"task": "punch", "references": "refs", "eval_envs": -1}, "body.eval_envs"),
         ({"task": "punch", "references": "refs", "push_ramp_steps": -1}, "body.push_ramp_steps"),
+        (
+            {"task": "punch", "references": "refs", "step_clamp_ramp_steps": [9, 3]},
+            "body.step_clamp_ramp_steps",
+        ),
+        (
+            {"task": "punch", "references": "refs", "step_clamp_ramp_steps": [-1, 3]},
+            "body.step_clamp_ramp_steps.0",
+        ),
         ({"task": "punch", "references": "refs", "root_cutoff_hz": 0}, "body.root_cutoff_hz"),
         ({"task": "punch", "references": "refs", "mode": "dance"}, "body.mode"),
         ({"task": "punch", "references": "refs", "backend": "bullet"}, "body.backend"),
@@ -151,6 +159,7 @@ def test_job_survives_a_killed_worker_and_yields_a_policy(
         "goal_focus": 1.0,
         "goal_lead_s": [0.6, 1.2],
         "push_ramp_steps": 100,
+        "step_clamp_ramp_steps": [100, 200],
         "root_cutoff_hz": 3.0,
         "eval_envs": 3,
         "eval_start_lead_s": 1.0,
