@@ -48,6 +48,13 @@ class EvalResult:
         clamped_share: Per joint (``protos.embodiment.JOINT_NAMES``), the share of the episodes'
             policy steps on which the gateway's clamps cut its target; joints cut on ≥ 1 % of the
             steps, most cut first (a policy that leans on a limit-pinned target shows here).
+        terminations: Per termination term (``TaskConfig.terminations`` and ``non_finite``), the
+            share of episodes it ended (an episode can hit more than one at its last step).
+        fall_phase: Where in the skill the terminated episodes ended, as shares of all episodes
+            (they sum to ``terminated_ratio``): ``before_goal`` (before t_g's window),
+            ``goal_window`` (within ``window_s`` of t_g), ``after_goal`` (after the window, before
+            the clip's last frame), ``hold`` (the hold after it); a task without t_g has only
+            ``clip`` and ``hold``.
     """
 
     task: str
@@ -61,6 +68,8 @@ class EvalResult:
     upright_ratio: float | None = None
     mode: str = "autonomous"
     clamped_share: dict[str, float] | None = None
+    terminations: dict[str, float] | None = None
+    fall_phase: dict[str, float] | None = None
 
     def to_json(self) -> dict[str, object]:
         """JSON-ready dict."""
@@ -124,6 +133,8 @@ def evaluate_policy(
         obs = env.get_observations()
         limit = env.max_episode_length + 1
         clamped, live_steps = np.zeros(env.target_excess.shape[1]), 0
+        hits: dict[str, int] = {}
+        phases = dict.fromkeys(_PHASES if task.name != "none" else ("clip", "hold"), 0)
         for step in range(limit):
             if video is not None and env.episodes_done[0] == 0 and step % 2 == 0:
                 frames.append(env.qpos(0))
@@ -131,9 +142,15 @@ def evaluate_policy(
             with torch.no_grad():
                 action = module(obs["policy"])
             live = env.episodes_done == 0  # still in the first episode: the one scored
+            frame, goal, clip_end = env.frame + 1, env.goal_frame.copy(), env.bank.clip_len[env.clip] - 1
             obs, _, _, _ = env.step(action)
             clamped += (np.abs(env.target_excess[live]) > 1e-9).sum(0)
             live_steps += int(live.sum())
+            fell = live & (env.episodes_done > 0) & (env.first_outcome[:, 2] == 1.0)
+            for name, hit in env.termination_hits.items():
+                hits[name] = hits.get(name, 0) + int((hit & fell).sum())
+            for i in np.flatnonzero(fell):  # the frame the episode ended on, before its reset
+                phases[_phase(int(frame[i]), int(goal[i]), int(clip_end[i]), task)] += 1
             if (env.episodes_done > 0).all():
                 break
         out = env.first_outcome.copy()
@@ -159,7 +176,25 @@ def evaluate_policy(
         upright_ratio=float(1.0 - terminated.mean()),
         mode=mode,
         clamped_share=_clamped_share(clamped, live_steps),
+        terminations={k: v / num_envs for k, v in hits.items()},
+        fall_phase={k: v / num_envs for k, v in phases.items()},
     )
+
+
+_PHASES = ("before_goal", "goal_window", "after_goal", "hold")
+"""``EvalResult.fall_phase`` keys of a task with an interaction time, in skill order."""
+
+
+def _phase(frame: int, goal_frame: int, clip_end: int, task: TaskConfig) -> str:
+    """Which phase of the skill reference frame ``frame`` lies in (``EvalResult.fall_phase``)."""
+    if frame > clip_end:
+        return "hold"
+    if task.name == "none":
+        return "clip"
+    half = round(task.window_s * 50.0)
+    if frame < goal_frame - half:
+        return "before_goal"
+    return "goal_window" if frame <= goal_frame + half else "after_goal"
 
 
 def _clamped_share(counts: np.ndarray, steps: int, floor: float = 0.01) -> dict[str, float]:

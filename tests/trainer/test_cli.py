@@ -36,6 +36,13 @@ def test_train_then_eval(reference_dir: Path, tmp_path: Path, capsys: pytest.Cap
     shares = record["clamped_share"]  # joint → share of steps the gateway's clamps cut its target
     assert set(shares) <= set(JOINT_NAMES) and all(0.01 <= v <= 1.0 for v in shares.values())
     assert list(shares.values()) == sorted(shares.values(), reverse=True)
+    # where the terminated episodes ended: the phases add up to the terminated share
+    phases = record["fall_phase"]
+    assert list(phases) == ["before_goal", "goal_window", "after_goal", "hold"]
+    assert sum(phases.values()) == pytest.approx(record["terminated_ratio"])
+    terms = record["terminations"]  # an episode can end on more than one term at once
+    assert {"root_height", "root_tilt", "non_finite"} <= set(terms)
+    assert max(terms.values()) <= record["terminated_ratio"] <= sum(terms.values()) + 1e-9
     # episodes started 1 s before t_g, with env 0's episode rendered
     video = tmp_path / "rollout.gif"
     args = ["trainer", "eval", "--task", "punch", "--policy", str(run / "policy"), "--references"]
