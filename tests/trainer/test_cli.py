@@ -60,6 +60,23 @@ def test_train_then_eval(reference_dir: Path, tmp_path: Path, capsys: pytest.Cap
     assert "start_lead_s:" in capsys.readouterr().err
 
 
+def test_fall_phase_places_a_frame_relative_to_t_g_and_the_clip_end() -> None:
+    from services.trainer.evaluate import _phase
+    from services.trainer.tasks import make_task
+
+    punch, none = make_task("punch"), make_task("none")  # Punch's window: ±0.5 s = ±25 frames
+    assert [_phase(f, 200, 397, punch) for f in (10, 174, 175, 225, 226, 397, 398)] == [
+        "before_goal",
+        "before_goal",
+        "goal_window",
+        "goal_window",
+        "after_goal",
+        "after_goal",
+        "hold",
+    ]
+    assert [_phase(f, 0, 100, none) for f in (0, 100, 101)] == ["clip", "clip", "hold"]
+
+
 def test_clamped_share_lists_the_joints_cut_on_at_least_one_percent() -> None:
     from services.trainer.evaluate import _clamped_share
 
