@@ -58,7 +58,7 @@ class TrainJobRequest(BaseModel):
     are failure-adaptive over the whole clip)."""
     goal_lead_s: tuple[LeadS, LeadS] | None = None
     """(lo, hi) lead of those starts before t_g, s (default: the env's, 0.7–2.5)."""
-    push_ramp_steps: int | None = Field(default=None, ge=0, le=10_000_000)
+    push_ramp_steps: StepCount | None = None
     """Push curriculum: policy steps per env over which pushes grow from 0 to the task's velocity
     (default: the env's, 0: full pushes from the start; the evaluation always pushes fully)."""
     step_clamp_ramp_steps: tuple[StepCount, StepCount] | None = None

@@ -21,7 +21,7 @@ import torch
 
 from protos.embodiment import JOINT_NAMES
 from protos.errors import InvalidInput
-from protos.policy import METADATA_FILES, PolicyMetadata
+from protos.policy import CONTROL_HZ, METADATA_FILES, PolicyMetadata
 from services.common.render import render_gif
 from services.trainer.env import EnvConfig, G1TrackingEnv, PolicyMode, policy_observation_terms
 from services.trainer.references import ReferenceBank
@@ -150,7 +150,7 @@ def evaluate_policy(
             for name, hit in env.termination_hits.items():
                 hits[name] = hits.get(name, 0) + int((hit & fell).sum())
             for i in np.flatnonzero(fell):  # the frame the episode ended on, before its reset
-                phases[_phase(int(frame[i]), int(goal[i]), int(clip_end[i]), task)] += 1
+                phases[_phase(int(frame[i]), int(goal[i]), int(clip_end[i]), task, env.hz)] += 1
             if (env.episodes_done > 0).all():
                 break
         out = env.first_outcome.copy()
@@ -185,13 +185,13 @@ _PHASES = ("before_goal", "goal_window", "after_goal", "hold")
 """``EvalResult.fall_phase`` keys of a task with an interaction time, in skill order."""
 
 
-def _phase(frame: int, goal_frame: int, clip_end: int, task: TaskConfig) -> str:
+def _phase(frame: int, goal_frame: int, clip_end: int, task: TaskConfig, hz: float = CONTROL_HZ) -> str:
     """Which phase of the skill reference frame ``frame`` lies in (``EvalResult.fall_phase``)."""
     if frame > clip_end:
         return "hold"
     if task.name == "none":
         return "clip"
-    half = round(task.window_s * 50.0)
+    half = round(task.window_s * hz)
     if frame < goal_frame - half:
         return "before_goal"
     return "goal_window" if frame <= goal_frame + half else "after_goal"
